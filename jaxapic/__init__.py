@@ -1,0 +1,32 @@
+"""jaxapic: hybrid particle/grid transfer schemes (PIC, FLIP, PIC/FLIP, RPIC, APIC) in JAX.
+
+Everything is a pure function over immutable pytrees; see README.md for a tour.
+"""
+
+from .diagnostics import grid_diagnostics as grid_diagnostics
+from .diagnostics import particle_diagnostics as particle_diagnostics
+from .grid import Grid as Grid
+from .grid import GridState as GridState
+from .kernels import CUBIC as CUBIC
+from .kernels import KERNELS as KERNELS
+from .kernels import LINEAR as LINEAR
+from .kernels import QUADRATIC as QUADRATIC
+from .kernels import Kernel as Kernel
+from .kernels import Stencil as Stencil
+from .kernels import get_kernel as get_kernel
+from .kernels import stencil as stencil
+from .particles import Particles as Particles
+from .particles import make_particles as make_particles
+from .particles import sample_ball as sample_ball
+from .particles import sample_box as sample_box
+from .schemes import APIC as APIC
+from .schemes import FLIP as FLIP
+from .schemes import PIC as PIC
+from .schemes import PICFLIP as PICFLIP
+from .schemes import RPIC as RPIC
+from .schemes import SCHEMES as SCHEMES
+from .schemes import SchemeParams as SchemeParams
+from .schemes import TransferScheme as TransferScheme
+from .schemes import make_scheme as make_scheme
+
+__version__ = "0.1.0"

@@ -1,0 +1,60 @@
+"""Conserved quantities and energies of particles and grids (DESIGN.md Sec. 3 and 4).
+
+Particle angular momentum about the origin counts the affine part (Jiang et al. 2015, Sec. 5.3):
+
+    L = sum_p m_p x_p x v_p + m_p eps:(C_p D_p)^T      (2D: m_p (x v_y - y v_x + B_yx - B_xy))
+
+and the particle kinetic energy splits into 1/2 m_p |v_p|^2 and the affine part
+1/2 m_p tr(C_p D_p C_p^T). Sums are accumulated in float64 when x64 is enabled, whatever the
+dtype of the state.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .grid import Grid, GridState
+from .kernels import Kernel, inertia_diagonal
+from .particles import Particles
+from .rotation import axial, cross
+
+PARTICLE_DIAGNOSTICS = (
+    "mass", "linear_momentum", "angular_momentum", "kinetic_energy", "affine_kinetic_energy"
+)
+GRID_DIAGNOSTICS = ("mass", "linear_momentum", "angular_momentum", "kinetic_energy")
+
+
+def _wide(a):
+    return a.astype(jnp.result_type(float))
+
+
+def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel) -> dict[str, Array]:
+    """Totals over particles: mass (), linear_momentum (d,), angular_momentum (2D () / 3D (3,)),
+    kinetic_energy (), affine_kinetic_energy (). D_p comes from `kernel` at the positions."""
+    D = _wide(inertia_diagonal(particles.x, grid, kernel))  # (n, d)
+    x, v, m, C = (_wide(a) for a in (particles.x, particles.v, particles.mass, particles.C))
+    B = C * D[:, None, :]  # C_p D_p with D_p diagonal
+    m_ = m[:, None] if grid.ndim == 3 else m
+    return {
+        "mass": jnp.sum(m),
+        "linear_momentum": jnp.sum(m[:, None] * v, axis=0),
+        "angular_momentum": jnp.sum(m_ * (cross(x, v) + axial(B)), axis=0),
+        "kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(v * v, axis=-1)),
+        "affine_kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(C * B, axis=(-1, -2))),
+    }
+
+
+def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..."]]:
+    """Totals over grid nodes: mass, linear_momentum, angular_momentum (about the origin) and
+    kinetic_energy = sum_i 1/2 m_i |v_i|^2."""
+    m = _wide(state.mass).reshape(-1)
+    v = _wide(state.velocity).reshape(-1, grid.ndim)
+    p = m[:, None] * v
+    x = _wide(grid.node_positions(m.dtype)).reshape(-1, grid.ndim)
+    return {
+        "mass": jnp.sum(m),
+        "linear_momentum": jnp.sum(p, axis=0),
+        "angular_momentum": jnp.sum(cross(x, p), axis=0),
+        "kinetic_energy": 0.5 * jnp.sum(p * v),
+    }

@@ -1,0 +1,47 @@
+"""Cross products and angular velocities in 2D and 3D: the one place the code branches on d.
+
+In 2D an angular quantity is a scalar (the z component); in 3D a 3-vector. With the matrix
+convention B = sum_i w_ip v_i d_ip^T used throughout (B[a, b] = v_a d_b),
+``axial(B) = sum_i w_ip d_ip x v_i``: 2D ``B[1, 0] - B[0, 1]``, 3D ``eps_kab B[b, a]``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+def cross(a: Float[Array, "... d"], b: Float[Array, "... d"]) -> Float[Array, "..."]:
+    """a x b: a scalar per pair in 2D, shape (...,); a vector in 3D, shape (..., 3)."""
+    if a.shape[-1] == 2:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return jnp.cross(a, b)
+
+
+def axial(M: Float[Array, "... d d"]) -> Float[Array, "..."]:
+    """The angular part eps:M^T of a matrix M: axial(v d^T) = d x v. 2D (...,), 3D (..., 3)."""
+    if M.shape[-1] == 2:
+        return M[..., 1, 0] - M[..., 0, 1]
+    return jnp.stack(
+        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]],
+        axis=-1,
+    )
+
+
+def skew(omega: Float[Array, "..."], ndim: int) -> Float[Array, "... d d"]:
+    """The matrix [omega]_x with [omega]_x r = omega x r (2D: omega is a scalar per particle)."""
+    z = jnp.zeros_like(omega[..., 0] if ndim == 3 else omega)
+    if ndim == 2:
+        return jnp.stack([jnp.stack([z, -omega], -1), jnp.stack([omega, z], -1)], -2)
+    wx, wy, wz = omega[..., 0], omega[..., 1], omega[..., 2]
+    return jnp.stack(
+        [jnp.stack([z, -wz, wy], -1), jnp.stack([wz, z, -wx], -1), jnp.stack([-wy, wx, z], -1)], -2
+    )
+
+
+def rotational_inertia(inertia: Float[Array, "... d"]) -> Float[Array, "..."]:
+    """K = tr(D) I - D for a diagonal D given by its diagonal; 2D returns the zz entry (...,),
+    3D the diagonal of K (..., 3)."""
+    if inertia.shape[-1] == 2:
+        return inertia[..., 0] + inertia[..., 1]
+    return jnp.sum(inertia, axis=-1, keepdims=True) - inertia

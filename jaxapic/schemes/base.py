@@ -1,0 +1,138 @@
+"""The interface every transfer scheme implements, and the stencil scatter/gather they share.
+
+A scheme is a frozen (hashable, static) dataclass holding its kernel. All schemes have the
+same two stages (DESIGN.md Sec. 3):
+
+    p2g(particles, grid, params) -> GridState
+    g2p(particles, before, after, grid, params) -> Particles
+
+``before`` is the grid right after P2G, ``after`` the grid after the grid update (FLIP needs
+both; the others read ``after`` only). P2G scatters every particle x stencil pair at once into
+flat node indices, one scalar field at a time (mass, then each momentum component).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..grid import Grid, GridState
+from ..kernels import QUADRATIC, Kernel, Stencil, stencil
+from ..particles import Particles
+
+
+class SchemeParams(eqx.Module):
+    """Traced parameters of the transfers (vmap and grad reach them).
+
+    Attributes:
+        flip_ratio: the PIC/FLIP blend a in [0, 1] used by ``pic_flip`` (0 = PIC, 1 = FLIP).
+    """
+
+    flip_ratio: Float[Array, ""] | float = 0.97
+
+
+def scatter_to_nodes(st: Stencil, values: Float[Array, "n s"], grid: Grid) -> Float[Array, "*shape"]:
+    """Sum per-(particle, node) scalars into the grid: one flat scatter of n*s values."""
+    flat = jnp.zeros(grid.num_nodes, values.dtype)
+    flat = flat.at[st.flat.reshape(-1)].add(values.reshape(-1), mode="drop")
+    return flat.reshape(grid.shape)
+
+
+def gather_from_nodes(field: Float[Array, "*shape d"], st: Stencil) -> Float[Array, "n s d"]:
+    """The node values of a vector field at every stencil node, (n, s, d); 0 outside the grid."""
+    d = field.shape[-1]
+    return field.reshape(-1, d).at[st.flat].get(mode="fill", fill_value=0)
+
+
+def interpolate(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Float[Array, "n d"]:
+    """sum_i w_ip v_i."""
+    return jnp.einsum("ps,psa->pa", st.weight, v_nodes)
+
+
+def affine_moment(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Float[Array, "n d d"]:
+    """B_p = sum_i w_ip v_i d_ip^T (Jiang et al. 2015, Eq. 8)."""
+    return jnp.einsum("ps,psa,psb->pab", st.weight, v_nodes, st.dpos)
+
+
+def velocity_gradient(st: Stencil, v_nodes: Float[Array, "n s d"], kernel: Kernel):
+    """APIC's C_p = B_p D_p^-1 (quadratic, cubic) or sum_i v_i (grad w_ip)^T (linear), (n, d, d)."""
+    if kernel.inverse_inertia is None:
+        return jnp.einsum("psa,psb->pab", v_nodes, st.grad)
+    return affine_moment(st, v_nodes) / st.inertia[:, None, :]
+
+
+def safe_divide(num, den):
+    """num / den where den > 0, else 0, with finite gradients everywhere."""
+    positive = den > 0
+    return jnp.where(positive, num / jnp.where(positive, den, 1), 0)
+
+
+def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid) -> GridState:
+    """Grid mass and velocity from per-particle mass (n,), velocity (n, d) and affine momentum
+    Q_p (n, d, d) (or None): (m v)_i = sum_p w_ip (m_p v_p + Q_p d_ip). Empty nodes get v = 0."""
+    pair_momentum = mass[:, None, None] * v[:, None, :]  # (n, 1, d)
+    if affine_momentum is not None:
+        pair_momentum = pair_momentum + jnp.einsum("pab,psb->psa", affine_momentum, st.dpos)
+    pair_momentum = st.weight[..., None] * pair_momentum
+    node_mass = scatter_to_nodes(st, st.weight * mass[:, None], grid)
+    momentum = jnp.stack(
+        [scatter_to_nodes(st, pair_momentum[..., a], grid) for a in range(grid.ndim)], axis=-1
+    )
+    return GridState(mass=node_mass, velocity=safe_divide(momentum, node_mass[..., None]))
+
+
+@dataclass(frozen=True)
+class TransferScheme:
+    """Base of all transfer schemes.
+
+    Class attributes:
+        name: the config name (``scheme.name``).
+        affine: what the scheme keeps in ``Particles.C``: "none" (always 0), "rigid" (the skew part,
+            an angular velocity) or "full" (the whole affine matrix).
+    """
+
+    kernel: Kernel = QUADRATIC
+    name: ClassVar[str] = ""
+    affine: ClassVar[str] = "none"
+
+    def project_affine(self, C: Float[Array, "n d d"]) -> Float[Array, "n d d"]:
+        """The part of C this scheme represents (used on initial states and in P2G)."""
+        if self.affine == "none":
+            return jnp.zeros_like(C)
+        if self.affine == "rigid":
+            return 0.5 * (C - jnp.swapaxes(C, -1, -2))
+        return C
+
+    def prepare(self, particles: Particles) -> Particles:
+        """An initial state in this scheme's representation (C projected, see `project_affine`)."""
+        return eqx.tree_at(lambda p: p.C, particles, self.project_affine(particles.C))
+
+    def stencil(self, particles: Particles, grid: Grid) -> Stencil:
+        return stencil(particles.x, grid, self.kernel)
+
+    def p2g(self, particles: Particles, grid: Grid, params: SchemeParams | None = None) -> GridState:
+        """Particle-to-grid transfer: node mass and velocity."""
+        with jax.named_scope(f"{self.name}_p2g"):
+            st = self.stencil(particles, grid)
+            affine = None
+            if self.affine != "none":
+                affine = particles.mass[:, None, None] * self.project_affine(particles.C)
+            return p2g_scatter(st, particles.mass, particles.v, affine, grid)
+
+    def g2p(self, particles: Particles, before: GridState, after: GridState, grid: Grid,
+            params: SchemeParams | None = None) -> Particles:
+        """Grid-to-particle transfer: new v and C (positions are advected by the step)."""
+        with jax.named_scope(f"{self.name}_g2p"):
+            st = self.stencil(particles, grid)
+            v, C = self.g2p_velocity(particles, st, before, after, params or SchemeParams())
+            return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
+
+    def g2p_velocity(self, particles: Particles, st: Stencil, before: GridState, after: GridState,
+                     params: SchemeParams):
+        """New particle velocity (n, d) and affine matrix (n, d, d); each scheme defines it."""
+        raise NotImplementedError

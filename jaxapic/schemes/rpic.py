@@ -1,0 +1,29 @@
+"""RPIC, rigid particle-in-cell (Jiang et al. 2015, Sec. 4): each particle also carries an angular
+velocity omega_p, kept as the skew part of ``Particles.C`` (C_p = [omega_p]_x).
+
+    P2G  (m v)_i = sum_p w_ip m_p (v_p + omega_p x d_ip)
+    G2P  v_p = sum_i w_ip v~_i,  L_p = sum_i w_ip d_ip x v~_i,  omega_p = K_p^-1 L_p,
+         K_p = tr(D_p) I - D_p
+
+Conserves angular momentum but still damps the non-rigid affine modes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..rotation import axial, rotational_inertia, skew
+from .base import TransferScheme, affine_moment, gather_from_nodes, interpolate, safe_divide
+
+
+@dataclass(frozen=True)
+class RPIC(TransferScheme):
+    name = "rpic"
+    affine = "rigid"
+
+    def g2p_velocity(self, particles, st, before, after, params):
+        v_nodes = gather_from_nodes(after.velocity, st)
+        # K_p is diagonal (tensor-product kernels); it vanishes only where L_p does (the linear
+        # kernel on grid lines), and there omega_p = 0.
+        omega = safe_divide(axial(affine_moment(st, v_nodes)), rotational_inertia(st.inertia))
+        return interpolate(st, v_nodes), skew(omega, particles.ndim)
