@@ -1,0 +1,119 @@
+"""The ``jaxapic`` command (also ``python -m jaxapic``).
+
+    jaxapic run CONFIG.toml [--set KEY=VALUE ...] [--init INIT.h5] [--out OUT.h5]
+    jaxapic config [--describe]
+
+Bad input (config keys, scene, initial-state file) is reported as ``jaxapic: error: ...`` with
+exit status 2 before anything is computed or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .options import ConfigError
+
+
+class RunError(RuntimeError):
+    """A run produced non-finite values; the message names the step and the quantity."""
+
+
+def first_non_finite(diagnostics: dict) -> tuple[int, str] | None:
+    """(step, name) of the earliest non-finite diagnostic, or None."""
+    worst = None
+    for name, values in diagnostics.items():
+        bad = ~np.isfinite(np.asarray(values, float).reshape(len(values), -1)).all(axis=1)
+        if bad.any():
+            step = int(np.argmax(bad))
+            if worst is None or step < worst[0]:
+                worst = (step, name)
+    return worst
+
+
+def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Path:
+    """Validate, build the scene, run and write the output file; returns its path."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # diagnostics are float64 whatever the precision
+
+    from . import __version__
+    from .config import load_config, to_toml
+    from .io import write_run
+    from .scenes import build_scene, check_initial_state
+    from .schemes import SchemeParams, make_scheme
+    from .simulate import simulate_round_trips
+
+    config = load_config(config_path, list(overrides), init)
+    if out is None:
+        out = Path("results") / f"{Path(config_path).stem if config_path else 'run'}.h5"
+    out = Path(out)
+    if out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a directory; give a file name such as run.h5")
+    grid = config.make_grid()
+    scheme = make_scheme(config.scheme.name, config.scheme.kernel)
+    particles = build_scene(config.scene.kind, config.scene.params, grid, config.precision, config.seed)
+    source = f"scene.kind = \"{config.scene.kind}\"" + (
+        f" ({config.scene.params['path']})" if config.scene.kind == "file" else "")
+    check_initial_state(particles, grid, scheme.kernel, source)
+    particles = scheme.prepare(particles)
+
+    log(f"jaxapic run: {scheme.name} ({scheme.kernel.name}), {grid.ndim}D grid {list(grid.shape)}, "
+        f"{particles.num} particles, {config.time.steps} steps, {config.precision}")
+    start = time.perf_counter()
+    run = simulate_round_trips(scheme, grid, particles, config.time.steps, config.time.save_every,
+                               SchemeParams(flip_ratio=config.scheme.flip_ratio))
+    elapsed = time.perf_counter() - start
+    bad = first_non_finite(run.diagnostics)
+    if bad is not None:
+        raise RunError(f"step {bad[0]}: {bad[1]} is not finite (NaN or inf); no output written")
+    path = write_run(out, run.diagnostics, run.frames, to_toml(config), __version__)
+    d = run.diagnostics
+    L0, L1 = np.atleast_1d(d["angular_momentum"][0]), np.atleast_1d(d["angular_momentum"][-1])
+    E0 = d["kinetic_energy"][0] + d["affine_kinetic_energy"][0]
+    E1 = d["kinetic_energy"][-1] + d["affine_kinetic_energy"][-1]
+    log(f"  {elapsed:.2f} s (compile included); angular momentum change "
+        f"{np.linalg.norm(L1 - L0) / max(np.linalg.norm(L0), 1e-300):.3e} (relative), "
+        f"energy change {(E1 - E0) / max(abs(E0), 1e-300):+.3e} (relative)")
+    log(f"wrote {path} and {path.with_suffix('.xdmf')}")
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxapic", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run one experiment from a TOML config")
+    run.add_argument("config", help="TOML config file (configs/*.toml)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config key, e.g. --set scheme.name=pic (repeatable)")
+    run.add_argument("--init", metavar="INIT.h5", help="initial-state file (sets scene.kind = file)")
+    run.add_argument("--out", metavar="OUT.h5", help="output file (default results/<config>.h5)")
+    cfg = sub.add_parser("config", help="document the config keys")
+    cfg.add_argument("--describe", action="store_true", help="print every key as a Markdown table")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            execute_run(args.config, args.set, args.init, args.out)
+        elif args.command == "config":
+            from .config import describe
+
+            print(describe())
+    except ConfigError as err:
+        print(f"jaxapic: error: {err}", file=sys.stderr)
+        return 2
+    except RunError as err:
+        print(f"jaxapic: run failed: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""Experiment configuration: TOML -> validated, frozen dataclasses (DESIGN.md Sec. 4).
+
+Every key is an `Option` with a default and a one-line doc (`describe()` prints them all).
+Unknown keys, wrong types, out-of-range values and impossible combinations are `ConfigError`s
+that name the key, the value and what is allowed, raised before anything is computed.
+``--set`` overrides use dotted keys and TOML values (``scheme.name=pic``, ``grid.shape=[32,32]``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from .grid import Grid
+from .kernels import KERNELS
+from .options import ConfigError, Option, check_option, check_table
+from .scenes import SCENES
+from .schemes import SCHEMES
+
+# Names DESIGN.md reserves for later milestones: asking for them gets a "not yet" message.
+PLANNED = {
+    "scheme.name": ("mls_mpm",),
+    "physics.model": ("elastic", "fluid_wc", "incompressible"),
+    "boundary.kind": ("sticky", "slip", "separate"),
+}
+
+TOP_LEVEL = {
+    "precision": Option("float64", "str", "dtype of the particle and grid state",
+                        choices=("float64", "float32")),
+    "seed": Option(0, "int", "seed of the sampling jitter", minimum=0),
+}
+SECTIONS: dict[str, dict[str, Option]] = {
+    "scheme": {
+        "name": Option("apic", "str", "transfer scheme", choices=tuple(SCHEMES) + PLANNED["scheme.name"]),
+        "kernel": Option("quadratic", "str", "B-spline interpolation kernel", choices=tuple(KERNELS)),
+        "flip_ratio": Option(0.97, "float", "PIC/FLIP blend a of pic_flip (0 = PIC, 1 = FLIP)",
+                             minimum=0.0, maximum=1.0),
+    },
+    "grid": {
+        "shape": Option((64, 64), "int_vector", "nodes per axis; its length (2 or 3) is the dimension"),
+        "dx": Option(1 / 64, "float", "node spacing", positive=True),
+        "origin": Option(None, "vector", "position of node 0; default all zeros"),
+    },
+    "time": {
+        "dt": Option(0.0, "float", "time step; 0 = pure P2G -> G2P round trips", minimum=0.0),
+        "steps": Option(100, "int", "number of steps", minimum=0),
+        "save_every": Option(10, "int", "particle frames every this many steps (and the last)",
+                             minimum=1),
+    },
+    "physics": {
+        "model": Option("none", "str", "material model",
+                        choices=("none",) + PLANNED["physics.model"]),
+        "gravity": Option(None, "vector", "gravitational acceleration; default 0"),
+    },
+    "boundary": {
+        "kind": Option("none", "str", "domain-wall condition", choices=("none",) + PLANNED["boundary.kind"]),
+        "thickness": Option(3, "int", "wall thickness in cells", minimum=0),
+    },
+}
+
+
+def _section_class(name: str, options: dict[str, Option]):
+    fields = [(key, Any, dataclasses.field(default=opt.default)) for key, opt in options.items()]
+    return dataclasses.make_dataclass(name, fields, frozen=True)
+
+
+SchemeConfig = _section_class("SchemeConfig", SECTIONS["scheme"])
+GridConfig = _section_class("GridConfig", SECTIONS["grid"])
+TimeConfig = _section_class("TimeConfig", SECTIONS["time"])
+PhysicsConfig = _section_class("PhysicsConfig", SECTIONS["physics"])
+BoundaryConfig = _section_class("BoundaryConfig", SECTIONS["boundary"])
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """The initial condition: a scene ``kind`` (see scenes.SCENES) and its parameters."""
+
+    kind: str = "rotating_disk"
+    params: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A whole, validated experiment description."""
+
+    precision: str = "float64"
+    seed: int = 0
+    scheme: Any = SchemeConfig()
+    grid: Any = GridConfig()
+    time: Any = TimeConfig()
+    physics: Any = PhysicsConfig()
+    boundary: Any = BoundaryConfig()
+    scene: SceneConfig = SceneConfig()
+
+    def make_grid(self) -> Grid:
+        return Grid(self.grid.shape, self.grid.dx, self.grid.origin)
+
+
+def _not_yet(key: str, value: str):
+    allowed = [c for c in _option(key).choices if c not in PLANNED[key]]
+    return ConfigError(
+        f'{key} = "{value}": not available yet (a later milestone of jaxapic); allowed now: '
+        + ", ".join(f'"{c}"' for c in allowed)
+    )
+
+
+def _option(key: str) -> Option:
+    section, name = key.split(".")
+    return SECTIONS[section][name]
+
+
+def parse_config(raw: dict) -> Config:
+    """Validate a TOML document (as a dict) into a `Config`; raises ConfigError."""
+    unknown = sorted(set(raw) - set(TOP_LEVEL) - set(SECTIONS) - {"scene"})
+    if unknown:
+        raise ConfigError(
+            f"{unknown[0]}: unknown key; allowed top-level keys: "
+            + ", ".join([*TOP_LEVEL, *(f"[{s}]" for s in (*SECTIONS, "scene"))])
+        )
+    top = {k: check_option(k, raw[k], opt) if k in raw else opt.default for k, opt in TOP_LEVEL.items()}
+    grid_values = check_table("grid", raw.get("grid", {}), SECTIONS["grid"])
+    ndim = len(grid_values["shape"])
+    if ndim not in (2, 3):
+        raise ConfigError(f"grid.shape = {list(grid_values['shape'])}: expected 2 or 3 integers")
+    if grid_values["origin"] is not None and len(grid_values["origin"]) != ndim:
+        raise ConfigError(f"grid.origin = {list(grid_values['origin'])}: expected {ndim} numbers")
+    try:
+        Grid(grid_values["shape"], grid_values["dx"], grid_values["origin"])
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    values = {"grid": grid_values}
+    for section in ("scheme", "time", "physics", "boundary"):
+        values[section] = check_table(section, raw.get(section, {}), SECTIONS[section], ndim)
+    for key, planned in PLANNED.items():
+        section, name = key.split(".")
+        if values[section][name] in planned:
+            raise _not_yet(key, values[section][name])
+    if values["time"]["dt"] != 0:
+        raise ConfigError(
+            f"time.dt = {values['time']['dt']!r}: with physics.model = \"none\" only dt = 0 (pure "
+            "transfer round trips) is available until the dynamics step lands; allowed: 0"
+        )
+    scene_raw = dict(raw.get("scene", {}))
+    kind = check_option("scene.kind", scene_raw.pop("kind", "rotating_disk"),
+                        Option(None, "str", "", choices=tuple(SCENES)))
+    params = check_table("scene", scene_raw, SCENES[kind].options, ndim,
+                         context=f' for scene.kind = "{kind}"')
+    return Config(
+        precision=top["precision"],
+        seed=top["seed"],
+        scheme=SchemeConfig(**values["scheme"]),
+        grid=GridConfig(**values["grid"]),
+        time=TimeConfig(**values["time"]),
+        physics=PhysicsConfig(**values["physics"]),
+        boundary=BoundaryConfig(**values["boundary"]),
+        scene=SceneConfig(kind, params),
+    )
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """Split ``KEY=VALUE``: a dotted key and a TOML value (bare words are strings)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set scheme.name=pic")
+    key, text = (s.strip() for s in item.split("=", 1))
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {item!r}: the key must be dotted names, e.g. time.steps")
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text
+    return key.split("."), value
+
+
+def load_config(path: str | Path | None, overrides: list[str] = (), init: str | None = None) -> Config:
+    """Read a TOML file (or start from the defaults when `path` is None), apply ``--set``
+    overrides and ``--init`` (which makes the scene ``file``), and validate."""
+    raw: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist")
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    for item in overrides:
+        keys, value = parse_override(item)
+        table = raw
+        for k in keys[:-1]:
+            table = table.setdefault(k, {})
+            if not isinstance(table, dict):
+                raise ConfigError(f"--set {item!r}: {k} is not a table")
+        table[keys[-1]] = value
+    if init is not None:
+        raw["scene"] = {"kind": "file", "path": str(init)}
+    return parse_config(raw)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def to_toml(config: Config) -> str:
+    """The resolved config as TOML text (keys left to their derived default are omitted)."""
+    lines = [f"{k} = {_toml_value(getattr(config, k))}" for k in TOP_LEVEL]
+    sections = {name: dataclasses.asdict(getattr(config, name)) for name in SECTIONS}
+    sections["scene"] = {"kind": config.scene.kind, **config.scene.params}
+    for name, table in sections.items():
+        lines.append(f"\n[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def describe() -> str:
+    """Every key, its default and its doc, as a Markdown table."""
+    rows = ["| key | default | meaning |", "|---|---|---|"]
+    entries = [(k, o) for k, o in TOP_LEVEL.items()]
+    entries += [(f"{s}.{k}", o) for s, opts in SECTIONS.items() for k, o in opts.items()]
+    entries.append(("scene.kind", Option("rotating_disk", "str", "initial condition: "
+                                         + ", ".join(SCENES))))
+    for kind, scene in SCENES.items():
+        entries += [(f"scene.{k} ({kind})", o) for k, o in scene.options.items()]
+    for key, opt in entries:
+        default = "derived" if opt.default is None else _toml_value(opt.default)
+        doc = opt.doc + (f" ({', '.join(opt.choices)})" if opt.choices else "")
+        rows.append(f"| `{key}` | `{default}` | {doc} |")
+    return "\n".join(rows)

@@ -1,0 +1,170 @@
+"""Initial conditions: named scenes (``[scene] kind = ...``) and the checks every initial state passes.
+
+Each scene fills a shape with particles (``particles.sample_*``), sets an analytic velocity field
+and sets C to that field's velocity gradient (what APIC represents exactly; PIC/FLIP drop it and
+RPIC keeps its skew part, see ``TransferScheme.prepare``). Lengths default to fractions of the
+grid's extent, so every scene fits any grid.
+
+    rotating_disk  a disk (2D) or ball (3D) in rigid rotation: v = v0 + omega x (x - centre)
+    taylor_green   the periodic Taylor-Green vortex field filling a box
+    box            a box of particles moving with a uniform velocity
+    file           particles read from an initial-state HDF5 file (see ``io.read_initial_state``)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .grid import Grid
+from .io import read_initial_state
+from .kernels import Kernel, inside_bounds, stencil_inside
+from .options import ConfigError, Option
+from .particles import Particles, make_particles, sample_ball, sample_box
+from .rotation import skew
+
+_FILL = {
+    "density": Option(1.0, "float", "mass per unit volume (particle mass = density x volume)",
+                      positive=True),
+    "ppc": Option(2, "int", "particles per cell per axis", minimum=1),
+    "jitter": Option(0.0, "float", "random displacement, as a fraction of a sub-cell (0 = lattice)",
+                     minimum=0.0, maximum=1.0),
+}
+_BOX = {
+    "lo": Option(None, "vector", "lower corner; default: 25% into the grid along each axis"),
+    "hi": Option(None, "vector", "upper corner; default: 75% into the grid along each axis"),
+}
+
+
+@dataclass(frozen=True)
+class Scene:
+    build: Callable[[dict, Grid, object, jax.Array], Particles]
+    options: dict[str, Option]
+    doc: str
+
+
+def _extent_point(grid: Grid, fraction: float) -> np.ndarray:
+    return grid.lower + fraction * (grid.upper - grid.lower)
+
+
+def _rotating_disk(p: dict, grid: Grid, dtype, key) -> Particles:
+    center = np.asarray(p["center"] if p["center"] is not None else _extent_point(grid, 0.5))
+    radius = p["radius"] or 0.25 * float(np.min(grid.upper - grid.lower))
+    x, vol = sample_ball(center, radius, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    omega = jnp.asarray(p["angular_velocity"], dtype)
+    W = skew(omega, grid.ndim)  # omega x r = W r
+    v0 = jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype)
+    v = v0 + (x - jnp.asarray(center, dtype)) @ W.T
+    n = x.shape[0]
+    return make_particles(x, v, mass=p["density"] * vol, volume=vol,
+                          C=jnp.broadcast_to(W, (n, grid.ndim, grid.ndim)))
+
+
+def _box_corners(p: dict, grid: Grid):
+    lo = np.asarray(p["lo"] if p["lo"] is not None else _extent_point(grid, 0.25))
+    hi = np.asarray(p["hi"] if p["hi"] is not None else _extent_point(grid, 0.75))
+    if np.any(hi <= lo):
+        raise ConfigError(f"scene.lo = {lo.tolist()}, scene.hi = {hi.tolist()}: need hi > lo on every axis")
+    return lo, hi
+
+
+def _taylor_green(p: dict, grid: Grid, dtype, key) -> Particles:
+    lo, hi = _box_corners(p, grid)
+    x, vol = sample_box(lo, hi, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    k = jnp.asarray(2 * np.pi / (hi - lo), dtype)
+    phase = (x - jnp.asarray(lo, dtype)) * k  # one period of the field across the box
+    s, c = jnp.sin(phase), jnp.cos(phase)
+    U = p["amplitude"]
+    n, d = x.shape
+    zero = jnp.zeros(n, dtype)
+    if d == 2:  # u = U sin x cos y, v = -U cos x sin y
+        v = U * jnp.stack([s[:, 0] * c[:, 1], -c[:, 0] * s[:, 1]], -1)
+        grad = U * jnp.stack([
+            jnp.stack([k[0] * c[:, 0] * c[:, 1], -k[1] * s[:, 0] * s[:, 1]], -1),
+            jnp.stack([k[0] * s[:, 0] * s[:, 1], -k[1] * c[:, 0] * c[:, 1]], -1),
+        ], -2)
+    else:  # u = U sin x cos y cos z, v = -U cos x sin y cos z, w = 0
+        v = U * jnp.stack([s[:, 0] * c[:, 1] * c[:, 2], -c[:, 0] * s[:, 1] * c[:, 2], zero], -1)
+        grad = U * jnp.stack([
+            jnp.stack([k[0] * c[:, 0] * c[:, 1] * c[:, 2], -k[1] * s[:, 0] * s[:, 1] * c[:, 2],
+                       -k[2] * s[:, 0] * c[:, 1] * s[:, 2]], -1),
+            jnp.stack([k[0] * s[:, 0] * s[:, 1] * c[:, 2], -k[1] * c[:, 0] * c[:, 1] * c[:, 2],
+                       k[2] * c[:, 0] * s[:, 1] * s[:, 2]], -1),
+            jnp.stack([zero, zero, zero], -1),
+        ], -2)
+    return make_particles(x, v, mass=p["density"] * vol, volume=vol, C=grad)
+
+
+def _box(p: dict, grid: Grid, dtype, key) -> Particles:
+    lo, hi = _box_corners(p, grid)
+    x, vol = sample_box(lo, hi, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    v = jnp.broadcast_to(jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype), x.shape)
+    return make_particles(x, v, mass=p["density"] * vol, volume=vol)
+
+
+def _file(p: dict, grid: Grid, dtype, key) -> Particles:
+    return read_initial_state(p["path"], grid.ndim, dtype)
+
+
+SCENES: dict[str, Scene] = {
+    "rotating_disk": Scene(_rotating_disk, {
+        "center": Option(None, "vector", "centre; default: the middle of the grid"),
+        "radius": Option(None, "float", "radius; default: a quarter of the grid's smallest extent",
+                         positive=True),
+        "angular_velocity": Option(1.0, "scalar_or_vector",
+                                   "rad/time; 2D a number, 3D a 3-vector (a number spins about z)"),
+        "velocity": Option(None, "vector", "translation velocity added to the rotation; default 0"),
+        **_FILL,
+    }, "a disk (2D) or ball (3D) in rigid rotation"),
+    "taylor_green": Scene(_taylor_green, {
+        **_BOX,
+        "amplitude": Option(1.0, "float", "peak speed U of the vortex field"),
+        **_FILL,
+    }, "one period of the Taylor-Green vortex field filling a box"),
+    "box": Scene(_box, {
+        **_BOX,
+        "velocity": Option(None, "vector", "uniform velocity; default 0"),
+        **_FILL,
+    }, "a box of particles with a uniform velocity"),
+    "file": Scene(_file, {
+        "path": Option(None, "str", "initial-state HDF5 file (/particles/x, v, mass, volume, "
+                       "optional C, F)", required=True),
+    }, "particles read from an initial-state file"),
+}
+
+
+def check_initial_state(particles: Particles, grid: Grid, kernel: Kernel, source: str) -> None:
+    """Raise ValueError unless the particles match the grid's dimension, are finite and every
+    stencil lies inside the grid. `source` names where they came from, for the message."""
+    if particles.ndim != grid.ndim:
+        raise ConfigError(
+            f"{source}: particles are {particles.ndim}D but grid.shape = {list(grid.shape)} is "
+            f"{grid.ndim}D; the grid and the particles must have the same dimension"
+        )
+    if particles.num == 0:
+        raise ConfigError(f"{source}: no particles (the scene is empty on this grid)")
+    for name in ("x", "v", "mass", "volume", "C", "F"):
+        bad = ~np.isfinite(np.asarray(getattr(particles, name)))
+        if bad.any():
+            raise ConfigError(f"{source}: particles.{name} has {int(bad.sum())} non-finite values")
+    inside = np.asarray(stencil_inside(particles.x, grid, kernel))
+    if not inside.all():
+        first = int(np.argmin(inside))
+        lo, hi = inside_bounds(grid, kernel)
+        raise ConfigError(
+            f"{source}: {int((~inside).sum())} of {particles.num} particles have a {kernel.name} "
+            f"stencil reaching outside the grid (first: particle {first} at "
+            f"{np.asarray(particles.x[first]).tolist()}); allowed positions on this grid: "
+            f"lo {lo.tolist()} <= x < hi {hi.tolist()} per axis"
+        )
+
+
+def build_scene(kind: str, params: dict, grid: Grid, dtype, seed: int) -> Particles:
+    """The initial particles of scene `kind` with validated `params` (see `SCENES`)."""
+    if kind not in SCENES:
+        raise ConfigError(f'scene.kind = "{kind}": unknown scene; allowed: {", ".join(SCENES)}')
+    return SCENES[kind].build(params, grid, dtype, jax.random.key(seed))
