@@ -7,8 +7,9 @@ particle frames every ``save_every`` steps (and at the last step).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +70,7 @@ def record(step: Callable, observe: Callable, frame: Callable, state, steps: int
     if tail:
         state, (obs, frames) = chunk(tail, state, None)
         parts.append((obs, jax.tree.map(lambda a: a[None], frames)))
-    obs, frames = (jax.tree.map(lambda *a: jnp.concatenate(a), *xs) for xs in zip(*parts))
+    obs, frames = (jax.tree.map(lambda *a: jnp.concatenate(a), *xs) for xs in zip(*parts, strict=True))
     return state, obs, frames
 
 
