@@ -126,7 +126,7 @@ def parse_config(raw: dict) -> Config:
     if ndim not in (2, 3):
         raise ConfigError(f"grid.shape = {list(grid_values['shape'])}: expected 2 or 3 integers")
     if grid_values["origin"] is not None and len(grid_values["origin"]) != ndim:
-        raise ConfigError(f"grid.origin = {list(grid_values['origin'])}: expected {ndim} numbers")
+        raise ConfigError(f"grid.origin = {raw['grid']['origin']}: expected {ndim} numbers (one per axis)")
     try:
         Grid(grid_values["shape"], grid_values["dx"], grid_values["origin"])
     except ValueError as err:
@@ -230,7 +230,11 @@ def describe() -> str:
     for kind, scene in SCENES.items():
         entries += [(f"scene.{k} ({kind})", o) for k, o in scene.options.items()]
     for key, opt in entries:
-        default = "derived" if opt.default is None else _toml_value(opt.default)
-        doc = opt.doc + (f" ({', '.join(opt.choices)})" if opt.choices else "")
+        default = "required" if opt.required else "derived" if opt.default is None else _toml_value(opt.default)
+        doc = opt.doc
+        if opt.choices:
+            later = PLANNED.get(key, ())
+            doc += f" ({', '.join(c for c in opt.choices if c not in later)}"
+            doc += f"; later: {', '.join(later)})" if later else ")"
         rows.append(f"| `{key}` | `{default}` | {doc} |")
     return "\n".join(rows)

@@ -1,0 +1,170 @@
+"""What a transfer alone conserves: Delta t = 0 round trips for every scheme x kernel x dimension.
+
+Each run transfers particles to the grid and back (P2G -> G2P, no grid update) 100 times on a
+rigidly rotating disk (3D: a ball spinning about a tilted axis) and on one period of the
+Taylor-Green vortex field, and reports the change after 1 and after 100 trips of
+
+    mass               |M_n - M_0| / M_0
+    linear momentum    |P_n - P_0| / sum_p m_p |v_p|
+    angular momentum   |L_n - L_0| / sum_p m_p |x_p - x_cm| |v_p|   (L about the origin, affine part in)
+    energy             (E_n - E_0) / E_0,  E = sum_p 1/2 m_p (|v_p|^2 + tr(C_p D_p C_p^T))
+
+(momenta are normalised by scales of the initial state, since both fields have P = 0 and the
+Taylor-Green field has L = 0; for the rigid disk the L scale is |L_0| less its affine part). Writes conservation.md, conservation.csv and conservation.png
+(2D, quadratic kernel, rotating disk: L and E against the number of trips).
+
+    python experiments/conservation_table.py --out results/conservation [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic import KERNELS, SCHEMES, make_scheme  # noqa: E402
+from jaxapic.config import load_config  # noqa: E402
+from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.scenes import build_scene, check_initial_state  # noqa: E402
+from jaxapic.schemes import SchemeParams  # noqa: E402
+from jaxapic.simulate import simulate_round_trips  # noqa: E402
+
+TRIPS = 100
+# The scenes, as --set overrides of the default config, per dimension.
+SCENES = {
+    2: {
+        "rotating disk": ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.kind=rotating_disk",
+                          "scene.radius=0.3", "scene.angular_velocity=1.0", "scene.jitter=0.5"],
+        "Taylor-Green": ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.kind=taylor_green",
+                         "scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]", "scene.jitter=0.5"],
+    },
+    3: {
+        "rotating ball": ["grid.shape=[16,16,16]", "grid.dx=0.0625", "grid.origin=[0,0,0]",
+                          "scene.kind=rotating_disk", "scene.radius=0.3",
+                          "scene.angular_velocity=[0.0,0.6,0.8]", "scene.jitter=0.5"],
+        "Taylor-Green": ["grid.shape=[16,16,16]", "grid.dx=0.0625", "grid.origin=[0,0,0]",
+                         "scene.kind=taylor_green", "scene.lo=[0.125,0.125,0.125]",
+                         "scene.hi=[0.875,0.875,0.875]", "scene.jitter=0.5"],
+    },
+}
+COLUMNS = ("mass", "linear momentum", "angular momentum", "energy")
+
+
+def changes(d: dict, scales: dict, n: int) -> dict[str, float]:
+    """The four relative changes between step 0 and step n of a run's diagnostics."""
+    energy = d["kinetic_energy"] + d["affine_kinetic_energy"]
+    P, L = d["linear_momentum"], d["angular_momentum"].reshape(len(energy), -1)
+    return {
+        "mass": abs(d["mass"][n] - d["mass"][0]) / d["mass"][0],
+        "linear momentum": np.linalg.norm(P[n] - P[0]) / scales["P"],
+        "angular momentum": np.linalg.norm(L[n] - L[0]) / scales["L"],
+        "energy": (energy[n] - energy[0]) / energy[0],
+    }
+
+
+def run_one(scheme_name: str, kernel: str, overrides: list[str]):
+    config = load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}"])
+    grid = config.make_grid()
+    scheme = make_scheme(scheme_name, kernel)
+    particles = build_scene(config.scene.kind, config.scene.params, grid, "float64", config.seed)
+    check_initial_state(particles, grid, scheme.kernel, "conservation_table scene")
+    particles = scheme.prepare(particles)
+    m, x, v = (np.asarray(a) for a in (particles.mass, particles.x, particles.v))
+    speed = np.linalg.norm(v, axis=-1)
+    arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)  # about the centre of mass
+    scales = {"P": np.sum(m * speed), "L": np.sum(m * arm * speed)}
+    run = simulate_round_trips(scheme, grid, particles, TRIPS, TRIPS,
+                               SchemeParams(flip_ratio=config.scheme.flip_ratio))
+    return run.diagnostics, scales, particles.num
+
+
+def fmt(value: float, signed: bool = False) -> str:
+    return "0" if value == 0 else (f"{value:+.1e}" if signed else f"{value:.1e}")
+
+
+def summary_table(rows: list[dict], dims) -> list[str]:
+    """One line per scheme x kernel: angular momentum and energy change after all trips."""
+    cols = [(d, scene, c) for d in dims for scene in SCENES[d]
+            for c in (("angular momentum", "energy") if scene.startswith("rotating") else ("energy",))]
+    head = [f"{d}D {scene}: {'ΔL' if c == 'angular momentum' else 'ΔE'}" for d, scene, c in cols]
+    lines = ["| scheme | kernel | " + " | ".join(head) + " |", "|---|---|" + "---:|" * len(cols)]
+    final = {(r["dim"], r["scene"], r["scheme"], r["kernel"]): r for r in rows if r["trips"] == TRIPS}
+    for name in SCHEMES:
+        for kernel in KERNELS:
+            cells = [fmt(final[d, scene, name, kernel][c], c == "energy") for d, scene, c in cols]
+            lines.append(f"| {name} | {kernel} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/conservation", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="2D only (the make demo run)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    dims = (2,) if args.quick else (2, 3)
+
+    rows, curves = [], {}
+    start = time.perf_counter()
+    for d in dims:
+        for scene, overrides in SCENES[d].items():
+            for name in SCHEMES:
+                for kernel in KERNELS:
+                    diag, scales, n = run_one(name, kernel, overrides)
+                    for trips in (1, TRIPS):
+                        rows.append({"dim": d, "scene": scene, "scheme": name, "kernel": kernel,
+                                     "particles": n, "trips": trips, **changes(diag, scales, trips)})
+                    if d == 2 and kernel == "quadratic" and scene == "rotating disk":
+                        curves[name] = diag
+    elapsed = time.perf_counter() - start
+
+    with atomic_write(out / "conservation.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    lines = [f"Relative change after {TRIPS} round trips (ΔL angular momentum, ΔE energy):", "",
+             *summary_table(rows, dims), "", "All quantities, after 1 and after 100 round trips:", "",
+             "| dim | scene | scheme | kernel | trips | " + " | ".join(COLUMNS) + " |",
+             "|---|---|---|---|---:|" + "---:|" * len(COLUMNS)]
+    for r in rows:
+        lines.append(f"| {r['dim']}D | {r['scene']} | {r['scheme']} | {r['kernel']} | {r['trips']} | "
+                     + " | ".join(fmt(r[c], c == "energy") for c in COLUMNS) + " |")
+    with atomic_write(out / "conservation.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    styles = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}
+    for name, diag in curves.items():
+        L = diag["angular_momentum"]
+        E = diag["kinetic_energy"] + diag["affine_kinetic_energy"]
+        for ax, y in zip(axes, (L / L[0], E / E[0]), strict=True):
+            ax.plot(diag["step"], y, styles[name], lw=2, label=name)
+    for ax, title in zip(axes, ("angular momentum L/L0", "energy E/E0 (affine part in)"), strict=True):
+        ax.set_xlabel("round trips (Δt = 0)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle("2D rotating disk, quadratic kernel: P2G → G2P round trips (flip, rpic, apic stay at 1)")
+    fig.tight_layout()
+    with atomic_write(out / "conservation.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+
+    print(f"{len(rows) // 2} runs of {TRIPS} round trips in {elapsed:.0f} s")
+    for name in ("conservation.md", "conservation.csv", "conservation.png"):
+        print(f"wrote {out / name}")
+
+
+if __name__ == "__main__":
+    main()
