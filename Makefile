@@ -23,6 +23,9 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q -m ''
 
+bench: $(STAMP)
+	$(BIN)/python benchmarks/transfer_throughput.py
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 

@@ -1,0 +1,77 @@
+"""The compiled round-trip loop: frame bookkeeping, agreement with stepping by hand, no recompiles."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_diagnostics, sample_ball
+from jaxapic.simulate import frame_steps, record, simulate_round_trips
+
+GRID = Grid((16, 16), 1 / 16)
+
+
+def disk(scheme):
+    x, vol = sample_ball([0.5, 0.5], 0.25, GRID.dx, ppc=2, jitter=0.5, key=jax.random.key(3))
+    v = jnp.stack([-(x[:, 1] - 0.5), x[:, 0] - 0.5], -1)
+    return scheme.prepare(make_particles(x, v, mass=vol, volume=vol))
+
+
+@pytest.mark.parametrize("steps, save_every, expected", [
+    (7, 3, [0, 3, 6, 7]), (6, 3, [0, 3, 6]), (2, 5, [0, 2]), (0, 4, [0]), (1, 1, [0, 1]),
+])
+def test_frame_steps(steps, save_every, expected):
+    assert frame_steps(steps, save_every).tolist() == expected
+
+
+def test_record_counts_steps_and_frames():
+    state, obs, frames = record(lambda s: (s + 1, None), lambda s, aux: s, lambda s: s,
+                                jnp.asarray(0), steps=7, save_every=3)
+    assert int(state) == 7
+    np.testing.assert_array_equal(obs, np.arange(1, 8))
+    np.testing.assert_array_equal(frames, [3, 6, 7])
+
+
+@pytest.mark.parametrize("name", ["pic", "apic"])
+def test_loop_matches_stepping_by_hand(name):
+    scheme = make_scheme(name, "quadratic")
+    p = disk(scheme)
+    run = simulate_round_trips(scheme, GRID, p, steps=5, save_every=2)
+    for _ in range(5):
+        g = scheme.p2g(p, GRID)
+        p = scheme.g2p(p, g, g, GRID)
+    np.testing.assert_allclose(run.particles.v, p.v, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(run.frames["v"][-1], p.v, rtol=1e-12, atol=1e-15)
+    final = particle_diagnostics(p, GRID, scheme.kernel)
+    np.testing.assert_allclose(run.diagnostics["kinetic_energy"][-1], final["kinetic_energy"], rtol=1e-12)
+    assert run.frames["x"].shape == (4, p.num, 2) and run.diagnostics["mass"].shape == (6,)
+
+
+def test_grid_kinetic_energy_is_the_transfer_grid():
+    """Step 0 holds the KE of the initial P2G; it bounds the particle energy for PIC from below
+    before G2P and from above after it (PIC round trips never add energy)."""
+    scheme = make_scheme("pic", "quadratic")
+    run = simulate_round_trips(scheme, GRID, disk(scheme), steps=3)
+    d = run.diagnostics
+    assert np.all(d["grid_kinetic_energy"] <= d["kinetic_energy"][:1] * (1 + 1e-12))
+    assert np.all(d["kinetic_energy"][1:] <= d["grid_kinetic_energy"][1:] * (1 + 1e-12))
+    assert d["grid_kinetic_energy"][0] > d["kinetic_energy"][1]
+
+
+def test_new_flip_ratio_does_not_recompile():
+    scheme = make_scheme("pic_flip", "linear")
+    p = disk(scheme)
+    trip = eqx.debug.assert_max_traces(max_traces=1)(
+        lambda p, params: scheme.g2p(p, g := scheme.p2g(p, GRID, params), g, GRID, params))
+    trip = jax.jit(trip)
+    for ratio in (0.0, 0.5, 0.97):
+        trip(p, SchemeParams(flip_ratio=jnp.asarray(ratio)))
+    from jaxapic.simulate import _round_trips
+
+    before = _round_trips._cache_size()
+    runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a))) for a in (0.1, 0.9)]
+    assert _round_trips._cache_size() == before + 1  # one compile serves both ratios
+    assert not np.allclose(runs[0].particles.v, runs[1].particles.v)
