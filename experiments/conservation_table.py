@@ -10,7 +10,8 @@ Taylor-Green vortex field, and reports the change after 1 and after 100 trips of
     energy             (E_n - E_0) / E_0,  E = sum_p 1/2 m_p (|v_p|^2 + tr(C_p D_p C_p^T))
 
 (momenta are normalised by scales of the initial state, since both fields have P = 0 and the
-Taylor-Green field has L = 0; for the rigid disk the L scale is |L_0| less its affine part). Writes conservation.md, conservation.csv and conservation.png
+Taylor-Green field has L = 0; for the rigid disk the L scale is |L_0| less its affine part).
+Writes conservation.md, conservation.csv and conservation.png
 (2D, quadratic kernel, rotating disk: L and E against the number of trips).
 
     python experiments/conservation_table.py --out results/conservation [--quick]

@@ -230,7 +230,8 @@ def describe() -> str:
     for kind, scene in SCENES.items():
         entries += [(f"scene.{k} ({kind})", o) for k, o in scene.options.items()]
     for key, opt in entries:
-        default = "required" if opt.required else "derived" if opt.default is None else _toml_value(opt.default)
+        default = _toml_value(opt.default) if opt.default is not None else "derived"
+        default = "required" if opt.required else default
         doc = opt.doc
         if opt.choices:
             later = PLANNED.get(key, ())

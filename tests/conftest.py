@@ -1,0 +1,79 @@
+"""Shared test setup: float64, the hypothesis profile, the grids and random particle clouds.
+
+Every drawn example has the same shapes (a fixed grid per dimension, a fixed particle count), so a
+jitted function compiles once per scheme x kernel x dimension, not once per example.
+"""
+
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+import jaxapic  # noqa: E402
+from jaxapic.kernels import inside_bounds  # noqa: E402
+
+settings.register_profile(
+    "jaxapic", deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile(
+    "jaxapic-long", deadline=None, max_examples=500, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile(os.environ.get("JAXAPIC_HYPOTHESIS_PROFILE", "jaxapic"))
+
+# Non-square grids with non-zero origins, so axis-order and origin mistakes show.
+GRIDS = {
+    2: jaxapic.Grid((16, 13), 0.1, (-0.3, 0.2)),
+    3: jaxapic.Grid((10, 9, 8), 0.125, (0.25, -0.5, 0.1)),
+}
+NUM_PARTICLES = {2: 48, 3: 64}
+
+
+def random_cloud(seed: int, grid: jaxapic.Grid, kernel: jaxapic.Kernel, region: str = "inside"):
+    """`NUM_PARTICLES[d]` particles, uniform at random in `region`, with random v ~ N(0, 1),
+    C ~ N(0, 1) (1/time) and masses in [0.5, 1.5]. Regions: "inside" (every stencil inside the
+    grid, `kernels.inside_bounds`), "corner" (the first 30% of "inside" per axis), "grid" (the
+    box of grid nodes; some stencils stick out) and "beyond" (two cells past the grid)."""
+    rng = np.random.default_rng(seed)
+    n, d = NUM_PARTICLES[grid.ndim], grid.ndim
+    lo, hi = inside_bounds(grid, kernel)
+    if region == "corner":
+        hi = lo + 0.3 * (hi - lo)
+    elif region == "grid":
+        lo, hi = grid.lower, grid.upper
+    elif region == "beyond":
+        lo, hi = grid.lower - 2 * grid.dx, grid.upper + 2 * grid.dx
+    elif region != "inside":
+        raise ValueError(f"region = {region!r}")
+    return jaxapic.make_particles(
+        rng.uniform(lo, hi, (n, d)),
+        rng.normal(size=(n, d)),
+        mass=rng.uniform(0.5, 1.5, n),
+        volume=grid.dx**d / 4,
+        C=rng.normal(size=(n, d, d)),
+    )
+
+
+@pytest.fixture(scope="session", params=[2, 3], ids=["2d", "3d"])
+def grid(request) -> jaxapic.Grid:
+    return GRIDS[request.param]
+
+
+@pytest.fixture(scope="session", params=list(jaxapic.KERNELS))
+def kernel(request) -> jaxapic.Kernel:
+    return jaxapic.get_kernel(request.param)
+
+
+@pytest.fixture(scope="session", params=list(jaxapic.SCHEMES))
+def scheme(request, kernel) -> jaxapic.TransferScheme:
+    return jaxapic.make_scheme(request.param, kernel)
+
+
+@pytest.fixture(scope="session")
+def cloud():
+    """The `random_cloud` builder."""
+    return random_cloud
