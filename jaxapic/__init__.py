@@ -21,6 +21,7 @@ from .particles import sample_ball as sample_ball
 from .particles import sample_box as sample_box
 from .schemes import APIC as APIC
 from .schemes import FLIP as FLIP
+from .schemes import MLSMPM as MLSMPM
 from .schemes import PIC as PIC
 from .schemes import PICFLIP as PICFLIP
 from .schemes import RPIC as RPIC

@@ -45,6 +45,11 @@ def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel) -> di
     }
 
 
+def grid_kinetic_energy(state: GridState) -> Float[Array, ""]:
+    """sum_i 1/2 m_i |v_i|^2 in the state's dtype."""
+    return 0.5 * jnp.sum(state.mass[..., None] * state.velocity**2)
+
+
 def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..."]]:
     """Totals over grid nodes: mass, linear_momentum, angular_momentum (about the origin) and
     kinetic_energy = sum_i 1/2 m_i |v_i|^2."""
@@ -56,5 +61,5 @@ def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..
         "mass": jnp.sum(m),
         "linear_momentum": jnp.sum(p, axis=0),
         "angular_momentum": jnp.sum(cross(x, p), axis=0),
-        "kinetic_energy": 0.5 * jnp.sum(p * v),
+        "kinetic_energy": grid_kinetic_energy(GridState(m, v)),
     }

@@ -1,8 +1,9 @@
 """Time loops: whole runs compiled as nested ``lax.scan``s, recording diagnostics every step and
 particle frames every ``save_every`` steps (and at the last step).
 
-`record` is generic over the step; `simulate_round_trips` drives it with the Delta t = 0 step of
-``step.make_round_trip``, the pure-transfer experiment (Jiang et al. 2015, Sec. 7).
+`record` is generic over the step; `simulate` drives it with ``step.make_step``, and
+`simulate_round_trips` is the Delta t = 0 special case (no material, no walls), the pure-transfer
+experiment of Jiang et al. 2015, Sec. 7.
 """
 
 from __future__ import annotations
@@ -15,11 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .diagnostics import grid_diagnostics, particle_diagnostics
-from .grid import Grid, GridState
+from .diagnostics import particle_diagnostics
+from .grid import Grid
 from .particles import Particles
+from .physics.boundary import Boundary
+from .physics.materials import MaterialParams
 from .schemes import SchemeParams, TransferScheme
-from .step import make_round_trip
+from .step import Params, Physics, State, initial_state, make_step
 
 
 class Run(NamedTuple):
@@ -74,44 +77,68 @@ def record(step: Callable, observe: Callable, frame: Callable, state, steps: int
     return state, obs, frames
 
 
-def _observe(particles: Particles, grid_state: GridState, grid: Grid, scheme: TransferScheme):
-    diag = particle_diagnostics(particles, grid, scheme.kernel)
-    diag["grid_kinetic_energy"] = grid_diagnostics(grid_state, grid)["kinetic_energy"]
+def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme, physics: Physics):
+    """Every diagnostic of a state (DESIGN.md Sec. 4), accumulated in float64 when enabled."""
+    p = state.particles
+    diag = particle_diagnostics(p, grid, scheme.kernel)
+    wide = jnp.result_type(float)
+    diag["grid_kinetic_energy"] = state.grid_kinetic_energy.astype(wide)
+    gravity = jnp.asarray(params.gravity, wide)
+    diag["potential_energy"] = -jnp.sum(p.mass.astype(wide) * (p.x.astype(wide) @ gravity))
+    material = physics.constitutive
+    if material is not None:
+        psi = jax.vmap(material.energy_density, in_axes=(0, 0, None))(p.F, p.J, params.material)
+        diag["elastic_energy"] = jnp.sum(p.volume.astype(wide) * psi.astype(wide))
+    diag["out_of_domain"] = state.out_of_domain
+    speed = jnp.sqrt(jnp.max(jnp.sum(p.v.astype(wide) ** 2, axis=-1)))
+    diag["cfl"] = speed * jnp.asarray(dt, wide) / grid.dx
     return diag
 
 
-def _frame(particles: Particles):
-    return {"x": particles.x, "v": particles.v, "C": particles.C}
+def _frame(state: State):
+    p = state.particles
+    return {"x": p.x, "v": p.v, "C": p.C}
 
 
-@partial(jax.jit, static_argnames=("scheme", "grid", "steps", "save_every"))
-def _round_trips(particles, params, scheme, grid, steps, save_every):
-    trip = make_round_trip(scheme, grid)
-    first = _observe(particles, scheme.p2g(particles, grid, params), grid, scheme)
+@partial(jax.jit, static_argnames=("scheme", "physics", "boundary", "grid", "steps", "save_every"))
+def _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_every):
+    step = make_step(scheme, physics, boundary, grid)
+    look = partial(observe, params=params, dt=dt, grid=grid, scheme=scheme, physics=physics)
+    first = look(state)
     if steps == 0:
-        return particles, *(jax.tree.map(lambda a: a[None], t) for t in (first, _frame(particles)))
-    last, obs, frames = record(
-        lambda p: trip(p, params), partial(_observe, grid=grid, scheme=scheme), _frame,
-        particles, steps, save_every,
-    )
+        return state, *(jax.tree.map(lambda a: a[None], t) for t in (first, _frame(state)))
+    last, obs, frames = record(lambda s: (step(s, params, dt), None), lambda s, _: look(s), _frame,
+                               state, steps, save_every)
     prepend = lambda a0, a: jnp.concatenate([a0[None], a])  # noqa: E731
-    return last, jax.tree.map(prepend, first, obs), jax.tree.map(prepend, _frame(particles), frames)
+    return last, jax.tree.map(prepend, first, obs), jax.tree.map(prepend, _frame(state), frames)
+
+
+def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
+             particles: Particles, params: Params, dt, steps: int, save_every: int | None = None) -> Run:
+    """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)`` in one jit.
+
+    `particles` should come from ``scheme.prepare``. `params` and `dt` are traced: new values reuse
+    the compiled loop. Diagnostics, each (steps + 1, ...): time, step, mass, linear_momentum,
+    angular_momentum, kinetic_energy, affine_kinetic_energy, grid_kinetic_energy (of the updated
+    grid each state came from; step 0: the P2G of the initial state), potential_energy
+    (-sum m g.x), elastic_energy (with a material), out_of_domain (particles clamped in that step)
+    and cfl (max |v| dt / dx).
+    """
+    save_every = save_every or max(steps, 1)
+    state = initial_state(particles, scheme, grid)
+    last, obs, frames = _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_every)
+    dt = float(dt)
+    diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
+    diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
+    saved = frame_steps(steps, save_every)
+    frames = {"step": saved, "time": saved * dt, **{k: np.asarray(v) for k, v in frames.items()}}
+    return Run(last.particles, diagnostics, frames)
 
 
 def simulate_round_trips(scheme: TransferScheme, grid: Grid, particles: Particles, steps: int,
                          save_every: int | None = None, params: SchemeParams | None = None) -> Run:
-    """`steps` Delta t = 0 round trips (P2G then G2P, grid update = identity) in one jit.
-
-    `particles` should come from ``scheme.prepare``. Diagnostics: time and step, particle mass,
-    linear_momentum, angular_momentum, kinetic_energy, affine_kinetic_energy, and
-    grid_kinetic_energy (of the grid each state was transferred from; of P2G for step 0).
-    """
-    save_every = save_every or max(steps, 1)
-    params = params if params is not None else SchemeParams()
-    last, obs, frames = _round_trips(particles, params, scheme, grid, steps, save_every)
-    diagnostics = {"time": np.zeros(steps + 1), "step": np.arange(steps + 1)}
-    diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
-    saved = frame_steps(steps, save_every)
-    frames = {"step": saved, "time": np.zeros(saved.size),
-              **{k: np.asarray(v) for k, v in frames.items()}}
-    return Run(last, diagnostics, frames)
+    """`steps` Delta t = 0 round trips (P2G then G2P, nothing in between): `simulate` with no
+    material, no walls, no gravity and dt = 0."""
+    full = Params(gravity=jnp.zeros(grid.ndim, particles.x.dtype), material=MaterialParams(),
+                  scheme=params if params is not None else SchemeParams())
+    return simulate(scheme, Physics("none"), Boundary("none"), grid, particles, full, 0.0, steps, save_every)

@@ -70,6 +70,8 @@ def kernel(request) -> jaxapic.Kernel:
 
 @pytest.fixture(scope="session", params=list(jaxapic.SCHEMES))
 def scheme(request, kernel) -> jaxapic.TransferScheme:
+    if request.param == "mls_mpm" and kernel.inverse_inertia is None:
+        pytest.skip("mls_mpm needs a constant D_p: no linear kernel (a config error)")
     return jaxapic.make_scheme(request.param, kernel)
 
 

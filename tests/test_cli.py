@@ -60,7 +60,8 @@ def test_output_layout(tmp_path):
     with h5py.File(out) as f:
         diag, frames = f["diagnostics"], f["frames"]
         assert set(diag) == {"time", "step", "mass", "linear_momentum", "angular_momentum",
-                             "kinetic_energy", "affine_kinetic_energy", "grid_kinetic_energy"}
+                             "kinetic_energy", "affine_kinetic_energy", "grid_kinetic_energy",
+                             "potential_energy", "out_of_domain", "cfl"}
         for name in diag:
             assert diag[name].shape[0] == T, name
         assert diag["linear_momentum"].shape == (T, 2) and diag["angular_momentum"].shape == (T,)

@@ -69,7 +69,7 @@ def test_new_flip_ratio_does_not_recompile():
     trip = jax.jit(trip)
     for ratio in (0.0, 0.5, 0.97):
         trip(p, SchemeParams(flip_ratio=jnp.asarray(ratio)))
-    from jaxapic.simulate import _round_trips
+    from jaxapic.simulate import _simulate as _round_trips
 
     before = _round_trips._cache_size()
     runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a))) for a in (0.1, 0.9)]

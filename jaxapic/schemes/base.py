@@ -43,6 +43,11 @@ def scatter_to_nodes(st: Stencil, values: Float[Array, "n s"], grid: Grid) -> Fl
     return flat.reshape(grid.shape)
 
 
+def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "n s d"], grid: Grid):
+    """Sum per-(particle, node) vectors into the grid, (*shape, d): one flat scatter per component."""
+    return jnp.stack([scatter_to_nodes(st, values[..., a], grid) for a in range(values.shape[-1])], -1)
+
+
 def gather_from_nodes(field: Float[Array, "*shape d"], st: Stencil) -> Float[Array, "n s d"]:
     """The node values of a vector field at every stencil node, (n, s, d); 0 outside the grid."""
     d = field.shape[-1]
@@ -59,10 +64,15 @@ def affine_moment(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Float[Array, "
     return jnp.einsum("ps,psa,psb->pab", st.weight, v_nodes, st.dpos)
 
 
+def gradient_of_interpolant(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Float[Array, "n d d"]:
+    """sum_i v_i (grad w_ip)^T: the gradient of the interpolated field at x_p (classical MPM)."""
+    return jnp.einsum("psa,psb->pab", v_nodes, st.grad)
+
+
 def velocity_gradient(st: Stencil, v_nodes: Float[Array, "n s d"], kernel: Kernel):
     """APIC's C_p = B_p D_p^-1 (quadratic, cubic) or sum_i v_i (grad w_ip)^T (linear), (n, d, d)."""
     if kernel.inverse_inertia is None:
-        return jnp.einsum("psa,psb->pab", v_nodes, st.grad)
+        return gradient_of_interpolant(st, v_nodes)
     return affine_moment(st, v_nodes) / st.inertia[:, None, :]
 
 
@@ -80,9 +90,7 @@ def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid) -> GridState:
         pair_momentum = pair_momentum + jnp.einsum("pab,psb->psa", affine_momentum, st.dpos)
     pair_momentum = st.weight[..., None] * pair_momentum
     node_mass = scatter_to_nodes(st, st.weight * mass[:, None], grid)
-    momentum = jnp.stack(
-        [scatter_to_nodes(st, pair_momentum[..., a], grid) for a in range(grid.ndim)], axis=-1
-    )
+    momentum = scatter_vectors_to_nodes(st, pair_momentum, grid)
     return GridState(mass=node_mass, velocity=safe_divide(momentum, node_mass[..., None]))
 
 
@@ -94,11 +102,14 @@ class TransferScheme:
         name: the config name (``scheme.name``).
         affine: what the scheme keeps in ``Particles.C``: "none" (always 0), "rigid" (the skew part,
             an angular velocity) or "full" (the whole affine matrix).
+        force_form: how a step applies stress: "gradient" (classical MPM grid force with grad w)
+            or "mls" (MLS-MPM, through the affine momentum in P2G).
     """
 
     kernel: Kernel = QUADRATIC
     name: ClassVar[str] = ""
     affine: ClassVar[str] = "none"
+    force_form: ClassVar[str] = "gradient"
 
     def project_affine(self, C: Float[Array, "n d d"]) -> Float[Array, "n d d"]:
         """The part of C this scheme represents (used on initial states and in P2G)."""
