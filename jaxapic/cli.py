@@ -43,10 +43,8 @@ def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Pa
 
     from . import __version__
     from .config import load_config, to_toml
+    from .experiment import build
     from .io import write_run
-    from .scenes import build_scene, check_initial_state
-    from .schemes import SchemeParams, make_scheme
-    from .simulate import simulate_round_trips
 
     config = load_config(config_path, list(overrides), init)
     if out is None:
@@ -54,33 +52,37 @@ def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Pa
     out = Path(out)
     if out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is a directory; give a file name such as run.h5")
-    grid = config.make_grid()
-    scheme = make_scheme(config.scheme.name, config.scheme.kernel)
-    particles = build_scene(config.scene.kind, config.scene.params, grid, config.precision, config.seed)
-    source = f"scene.kind = \"{config.scene.kind}\"" + (
-        f" ({config.scene.params['path']})" if config.scene.kind == "file" else "")
-    check_initial_state(particles, grid, scheme.kernel, source)
-    particles = scheme.prepare(particles)
-
-    log(f"jaxapic run: {scheme.name} ({scheme.kernel.name}), {grid.ndim}D grid {list(grid.shape)}, "
-        f"{particles.num} particles, {config.time.steps} steps, {config.precision}")
+    exp = build(config)
+    log(f"jaxapic run: {exp.scheme.name} ({exp.scheme.kernel.name}), {exp.physics.model}, "
+        f"{exp.grid.ndim}D grid {list(exp.grid.shape)}, {exp.particles.num} particles, "
+        f"{config.time.steps} steps of dt = {exp.dt:.4g}, {config.precision}")
     start = time.perf_counter()
-    run = simulate_round_trips(scheme, grid, particles, config.time.steps, config.time.save_every,
-                               SchemeParams(flip_ratio=config.scheme.flip_ratio))
+    run = exp.run()
     elapsed = time.perf_counter() - start
     bad = first_non_finite(run.diagnostics)
     if bad is not None:
         raise RunError(f"step {bad[0]}: {bad[1]} is not finite (NaN or inf); no output written")
     path = write_run(out, run.diagnostics, run.frames, to_toml(config), __version__)
-    d = run.diagnostics
-    L0, L1 = np.atleast_1d(d["angular_momentum"][0]), np.atleast_1d(d["angular_momentum"][-1])
-    E0 = d["kinetic_energy"][0] + d["affine_kinetic_energy"][0]
-    E1 = d["kinetic_energy"][-1] + d["affine_kinetic_energy"][-1]
-    log(f"  {elapsed:.2f} s (compile included); angular momentum change "
-        f"{np.linalg.norm(L1 - L0) / max(np.linalg.norm(L0), 1e-300):.3e} (relative), "
-        f"energy change {(E1 - E0) / max(abs(E0), 1e-300):+.3e} (relative)")
+    log(summary(run.diagnostics, elapsed))
     log(f"wrote {path} and {path.with_suffix('.xdmf')}")
     return path
+
+
+def summary(d: dict, elapsed: float) -> str:
+    """One paragraph: wall time, angular momentum and energy drift, clamped particles, max CFL."""
+    L0, L1 = np.atleast_1d(d["angular_momentum"][0]), np.atleast_1d(d["angular_momentum"][-1])
+    energy = d["kinetic_energy"] + d["affine_kinetic_energy"] + d["potential_energy"]
+    energy = energy + d.get("elastic_energy", 0.0)
+    E0 = energy[0]
+    lines = [f"  {elapsed:.2f} s (compile included); angular momentum {np.round(L0, 12).tolist()} -> "
+             f"{np.round(L1, 12).tolist()}, "
+             f"total energy change {(energy[-1] - E0) / max(abs(E0), 1e-300):+.3e} (relative), "
+             f"max CFL number {np.max(d['cfl']):.3g}"]
+    clamped = np.asarray(d["out_of_domain"])
+    if clamped.any():
+        lines.append(f"  warning: particles left the grid and were clamped back {int(clamped.sum())} times "
+                     f"(first at step {int(np.argmax(clamped > 0))}); see /diagnostics/out_of_domain")
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:

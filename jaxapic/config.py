@@ -17,14 +17,14 @@ from typing import Any
 from .grid import Grid
 from .kernels import KERNELS
 from .options import ConfigError, Option, check_option, check_table
+from .physics.boundary import BOUNDARY_KINDS
 from .scenes import SCENES
-from .schemes import SCHEMES
+from .schemes import SCHEMES, make_scheme
+from .step import ELASTIC_MATERIALS, MODELS
 
 # Names DESIGN.md reserves for later milestones: asking for them gets a "not yet" message.
 PLANNED = {
-    "scheme.name": ("mls_mpm",),
-    "physics.model": ("elastic", "fluid_wc", "incompressible"),
-    "boundary.kind": ("sticky", "slip", "separate"),
+    "physics.model": ("incompressible",),
 }
 
 TOP_LEVEL = {
@@ -34,7 +34,7 @@ TOP_LEVEL = {
 }
 SECTIONS: dict[str, dict[str, Option]] = {
     "scheme": {
-        "name": Option("apic", "str", "transfer scheme", choices=tuple(SCHEMES) + PLANNED["scheme.name"]),
+        "name": Option("apic", "str", "transfer scheme", choices=tuple(SCHEMES)),
         "kernel": Option("quadratic", "str", "B-spline interpolation kernel", choices=tuple(KERNELS)),
         "flip_ratio": Option(0.97, "float", "PIC/FLIP blend a of pic_flip (0 = PIC, 1 = FLIP)",
                              minimum=0.0, maximum=1.0),
@@ -45,18 +45,25 @@ SECTIONS: dict[str, dict[str, Option]] = {
         "origin": Option(None, "vector", "position of node 0; default all zeros"),
     },
     "time": {
-        "dt": Option(0.0, "float", "time step; 0 = pure P2G -> G2P round trips", minimum=0.0),
+        "dt": Option(0.0, "float_or_auto", 'time step; 0 = pure P2G -> G2P round trips; "auto" = '
+                     "time.cfl x dx / (wave speed + max initial speed)", minimum=0.0),
         "steps": Option(100, "int", "number of steps", minimum=0),
         "save_every": Option(10, "int", "particle frames every this many steps (and the last)",
                              minimum=1),
+        "cfl": Option(0.4, "float", 'CFL number of dt = "auto"', positive=True, maximum=1.0),
+        "allow_unstable": Option(False, "bool", "run a dt above the CFL limit (CFL number 1) anyway"),
     },
     "physics": {
-        "model": Option("none", "str", "material model",
-                        choices=("none",) + PLANNED["physics.model"]),
+        "model": Option("none", "str", "material model", choices=MODELS + PLANNED["physics.model"]),
+        "material": Option("fixed_corotated", "str", "elastic energy density (model = elastic)",
+                           choices=ELASTIC_MATERIALS),
+        "youngs_modulus": Option(1e4, "float", "Young's modulus E (elastic)", positive=True),
+        "poisson_ratio": Option(0.2, "float", "Poisson's ratio nu in (-1, 0.5) (elastic)"),
+        "bulk_modulus": Option(400.0, "float", "bulk modulus K (fluid_wc)", positive=True),
         "gravity": Option(None, "vector", "gravitational acceleration; default 0"),
     },
     "boundary": {
-        "kind": Option("none", "str", "domain-wall condition", choices=("none",) + PLANNED["boundary.kind"]),
+        "kind": Option("none", "str", "domain-wall condition", choices=BOUNDARY_KINDS),
         "thickness": Option(3, "int", "wall thickness in cells", minimum=0),
     },
 }
@@ -138,11 +145,13 @@ def parse_config(raw: dict) -> Config:
         section, name = key.split(".")
         if values[section][name] in planned:
             raise _not_yet(key, values[section][name])
-    if values["time"]["dt"] != 0:
-        raise ConfigError(
-            f"time.dt = {values['time']['dt']!r}: with physics.model = \"none\" only dt = 0 (pure "
-            "transfer round trips) is available until the dynamics step lands; allowed: 0"
-        )
+    nu = values["physics"]["poisson_ratio"]
+    if not -1 < nu < 0.5:
+        raise ConfigError(f"physics.poisson_ratio = {nu!r}: expected a number in (-1, 0.5), open")
+    try:
+        make_scheme(values["scheme"]["name"], values["scheme"]["kernel"])
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     scene_raw = dict(raw.get("scene", {}))
     kind = check_option("scene.kind", scene_raw.pop("kind", "rotating_disk"),
                         Option(None, "str", "", choices=tuple(SCENES)))

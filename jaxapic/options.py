@@ -23,6 +23,7 @@ KIND_DESCRIPTION = {
     "vector": "a list of d numbers (d = grid dimension)",
     "int_vector": "a list of 2 or 3 integers",
     "scalar_or_vector": "a number (2D) or a list of 3 numbers (3D)",
+    "float_or_auto": 'a number or "auto"',
 }
 
 
@@ -87,7 +88,9 @@ def check_option(key: str, value, opt: Option, ndim: int | None = None):
         if not isinstance(value, int) or isinstance(value, bool):
             raise _bad(key, value, allowed)
         return _check_number(key, value, opt, allowed)
-    if opt.kind == "float":
+    if opt.kind == "float_or_auto" and value == "auto":
+        return value
+    if opt.kind in ("float", "float_or_auto"):
         return float(_check_number(key, value, opt, allowed))
     if opt.kind == "int_vector":
         if not isinstance(value, (list, tuple)) or not all(

@@ -90,8 +90,9 @@ def _jitter(points: np.ndarray, h: np.ndarray, jitter: float, key, dtype):
         return x
     if key is None:
         raise ValueError("jitter > 0 needs a PRNG key (jax.random.key(seed))")
-    u = jax.random.uniform(key, x.shape, dtype, minval=-0.5, maxval=0.5)
-    return x + jitter * u * jnp.asarray(h, dtype)
+    # draw in the widest float so float32 and float64 runs sample the same positions
+    u = jax.random.uniform(key, x.shape, jnp.result_type(float), minval=-0.5, maxval=0.5)
+    return (jnp.asarray(points) + jitter * u * jnp.asarray(h)).astype(x.dtype)
 
 
 def sample_box(lo, hi, dx: float, ppc: int = 2, jitter: float = 0.0, key=None, dtype=None):

@@ -8,6 +8,10 @@ grid's extent, so every scene fits any grid.
     rotating_disk  a disk (2D) or ball (3D) in rigid rotation: v = v0 + omega x (x - centre)
     taylor_green   the periodic Taylor-Green vortex field filling a box
     box            a box of particles moving with a uniform velocity
+    colliding_disks  two elastic disks (3D: balls) flying at each other (Sulsky et al. 1995)
+    falling_block  particles uniform at random in a box with an initial velocity (as in mpm88)
+    dam_break      a block of fluid at rest in the lower corner
+    vibrating_bar  a bar along x fixed at its left end, moving in its first axial mode
     file           particles read from an initial-state HDF5 file (see ``io.read_initial_state``)
 """
 
@@ -106,6 +110,63 @@ def _box(p: dict, grid: Grid, dtype, key) -> Particles:
     return make_particles(x, v, mass=p["density"] * vol, volume=vol)
 
 
+def _axis_vector(grid: Grid, value: float) -> np.ndarray:
+    e = np.zeros(grid.ndim)
+    e[0] = value
+    return e
+
+
+def _colliding_disks(p: dict, grid: Grid, dtype, key) -> Particles:
+    a = np.asarray(p["center_a"] if p["center_a"] is not None else _extent_point(grid, 0.5)
+                   - _axis_vector(grid, 0.2 * (grid.upper - grid.lower)[0]))
+    b = np.asarray(p["center_b"] if p["center_b"] is not None else _extent_point(grid, 0.5)
+                   + _axis_vector(grid, 0.2 * (grid.upper - grid.lower)[0]))
+    radius = p["radius"] or 0.12 * float(np.min(grid.upper - grid.lower))
+    velocity = np.asarray(p["velocity"] if p["velocity"] is not None else _axis_vector(grid, 0.5))
+    key_a, key_b = jax.random.split(key)
+    xa, vol = sample_ball(a, radius, grid.dx, p["ppc"], p["jitter"], key_a, dtype)
+    xb, _ = sample_ball(b, radius, grid.dx, p["ppc"], p["jitter"], key_b, dtype)
+    v = np.concatenate([np.broadcast_to(velocity, xa.shape), np.broadcast_to(-velocity, xb.shape)])
+    return make_particles(jnp.concatenate([xa, xb]), jnp.asarray(v, dtype), mass=p["density"] * vol,
+                          volume=vol)
+
+
+def _falling_block(p: dict, grid: Grid, dtype, key) -> Particles:
+    lo, hi = _box_corners(p, grid)
+    # drawn in the widest float so float32 and float64 runs start from the same positions
+    x = jax.random.uniform(key, (p["count"], grid.ndim), jnp.result_type(float), lo, hi).astype(dtype)
+    vol = p["particle_volume"] or float(np.prod(hi - lo)) / p["count"]
+    v = jnp.broadcast_to(jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype), x.shape)
+    return make_particles(x, v, mass=p["density"] * vol, volume=vol)
+
+
+def _dam_break(p: dict, grid: Grid, dtype, key) -> Particles:
+    extent = grid.upper - grid.lower
+    lo = np.asarray(p["lo"] if p["lo"] is not None else grid.lower + 4 * grid.dx)
+    default_size = np.full(grid.ndim, 0.25) * extent
+    default_size[1] = 0.5 * extent[1]
+    size = np.asarray(p["size"] if p["size"] is not None else default_size)
+    x, vol = sample_box(lo, lo + size, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    return make_particles(x, mass=p["density"] * vol, volume=vol)
+
+
+def _vibrating_bar(p: dict, grid: Grid, dtype, key) -> Particles:
+    extent = grid.upper - grid.lower
+    fixed = p["fixed_end"] if p["fixed_end"] is not None else float(grid.lower[0] + 2 * grid.dx)
+    length = p["length"] or 0.5 * float(extent[0])
+    width = p["width"] or 0.1 * float(np.min(extent))
+    middle = _extent_point(grid, 0.5)
+    lo, hi = middle - width / 2, middle + width / 2
+    lo[0], hi[0] = fixed - grid.dx, fixed + length
+    x, vol = sample_box(lo, hi, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    s = x[:, 0] - fixed
+    k = 0.5 * np.pi / length
+    v = jnp.zeros_like(x).at[:, 0].set(p["amplitude"] * jnp.sin(k * jnp.clip(s, 0.0, length)))
+    dvx_dx = jnp.where((s > 0) & (s < length), p["amplitude"] * k * jnp.cos(k * s), 0.0)
+    C = jnp.zeros(x.shape + (grid.ndim,), dtype).at[:, 0, 0].set(dvx_dx)
+    return make_particles(x, v, mass=p["density"] * vol, volume=vol, C=C)
+
+
 def _file(p: dict, grid: Grid, dtype, key) -> Particles:
     return read_initial_state(p["path"], grid.ndim, dtype)
 
@@ -130,6 +191,36 @@ SCENES: dict[str, Scene] = {
         "velocity": Option(None, "vector", "uniform velocity; default 0"),
         **_FILL,
     }, "a box of particles with a uniform velocity"),
+    "colliding_disks": Scene(_colliding_disks, {
+        "center_a": Option(None, "vector", "centre of the first disk; default 30% along x, mid-height"),
+        "center_b": Option(None, "vector", "centre of the second disk; default 70% along x"),
+        "radius": Option(None, "float", "radius of both; default 12% of the smallest extent", positive=True),
+        "velocity": Option(None, "vector", "velocity of the first disk (the second: minus it); "
+                           "default 0.5 along x"),
+        **_FILL,
+    }, "two elastic disks (3D: balls) flying at each other"),
+    "falling_block": Scene(_falling_block, {
+        **_BOX,
+        "count": Option(1000, "int", "number of particles, uniform at random in the box", minimum=1),
+        "velocity": Option(None, "vector", "initial velocity; default 0"),
+        "density": _FILL["density"],
+        "particle_volume": Option(None, "float", "volume of each particle; default box volume / count",
+                                  positive=True),
+    }, "particles uniform at random in a box (mpm88's block)"),
+    "dam_break": Scene(_dam_break, {
+        "lo": Option(None, "vector", "lower corner of the column; default 4 cells from the grid's corner"),
+        "size": Option(None, "vector", "extent of the column; default 25% wide, 50% high (25% deep)"),
+        **_FILL,
+    }, "a fluid column at rest in the lower corner"),
+    "vibrating_bar": Scene(_vibrating_bar, {
+        "fixed_end": Option(None, "float", "x of the fixed end; default 2 cells from the lower x end "
+                            "(the last node of a sticky wall of thickness 3)"),
+        "length": Option(None, "float", "free length L from the fixed end; default half the x extent",
+                         positive=True),
+        "width": Option(None, "float", "transverse size; default 10% of the smallest extent", positive=True),
+        "amplitude": Option(0.1, "float", "tip velocity v0 of the first mode v_x = v0 sin(pi s / 2L)"),
+        **_FILL,
+    }, "an elastic bar fixed at one end in its first axial mode"),
     "file": Scene(_file, {
         "path": Option(None, "str", "initial-state HDF5 file (/particles/x, v, mass, volume, "
                        "optional C, F)", required=True),

@@ -32,8 +32,17 @@ def lame_parameters(youngs_modulus, poisson_ratio):
 
 
 def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
-    """R of F = R S by the scaled Newton iteration X <- (g X + X^-T / g) / 2, g = |X^-1|^(1/2)
-    / |X|^(1/2) (Frobenius). Converges quadratically for det F != 0; differentiable throughout."""
+    """R of the polar decomposition F = R S (R a rotation for det F > 0).
+
+    2D: closed form, R = rotation by the angle of (F00 + F11, F10 - F01). 3D: the scaled Newton
+    iteration X <- (g X + X^-T / g) / 2, g = (|X^-1| / |X|)^(1/2) (Frobenius norms; Higham 1986),
+    which converges quadratically for det F != 0. Both are smooth at F = I and at repeated
+    singular values."""
+    if F.shape[-1] == 2:
+        c, s = F[0, 0] + F[1, 1], F[1, 0] - F[0, 1]
+        norm = jnp.sqrt(c * c + s * s)
+        c, s = c / norm, s / norm
+        return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
     def body(_, X):
         Xinv_T = jnp.linalg.inv(X).T

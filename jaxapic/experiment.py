@@ -1,0 +1,70 @@
+"""From a validated `Config` to a runnable experiment: grid, scheme, physics, walls, the initial
+particles, the traced parameters and the time step (``time.dt = "auto"`` resolved, CFL-checked).
+
+Everything here happens before any compute, so bad input fails fast with a `ConfigError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from .config import Config
+from .grid import Grid
+from .particles import Particles
+from .physics.boundary import Boundary
+from .physics.materials import MaterialParams
+from .physics.stability import resolve_dt
+from .scenes import build_scene, check_initial_state
+from .schemes import SchemeParams, TransferScheme, make_scheme
+from .simulate import Run, simulate
+from .step import Params, Physics
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Everything one run needs; `run()` executes it."""
+
+    config: Config
+    grid: Grid
+    scheme: TransferScheme
+    physics: Physics
+    boundary: Boundary
+    particles: Particles
+    params: Params
+    dt: float
+
+    def run(self, steps: int | None = None) -> Run:
+        steps = self.config.time.steps if steps is None else steps
+        return simulate(self.scheme, self.physics, self.boundary, self.grid, self.particles, self.params,
+                        self.dt, steps, self.config.time.save_every)
+
+
+def make_params(config: Config, dtype) -> Params:
+    """The traced parameters a config sets (gravity, material constants, flip ratio)."""
+    ph = config.physics
+    gravity = ph.gravity if ph.gravity is not None else (0.0,) * len(config.grid.shape)
+    scalar = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return Params(
+        gravity=jnp.asarray(gravity, dtype),
+        material=MaterialParams(scalar(ph.youngs_modulus), scalar(ph.poisson_ratio), scalar(ph.bulk_modulus)),
+        scheme=SchemeParams(scalar(config.scheme.flip_ratio)),
+    )
+
+
+def build(config: Config) -> Experiment:
+    """Validate the scene against the grid and resolve dt; raises ConfigError on bad input."""
+    grid = config.make_grid()
+    scheme = make_scheme(config.scheme.name, config.scheme.kernel)
+    physics = Physics(config.physics.model, config.physics.material)
+    boundary = Boundary(config.boundary.kind, config.boundary.thickness)
+    particles = build_scene(config.scene.kind, config.scene.params, grid, config.precision, config.seed)
+    source = f'scene.kind = "{config.scene.kind}"'
+    if config.scene.kind == "file":
+        source += f" ({config.scene.params['path']})"
+    check_initial_state(particles, grid, scheme.kernel, source)
+    params = make_params(config, config.precision)
+    t = config.time
+    dt = resolve_dt(t.dt, t.cfl, t.allow_unstable, physics.model, params.material, particles, grid.dx)
+    return Experiment(config, grid, scheme, physics, boundary, scheme.prepare(particles), params, dt)

@@ -1,0 +1,52 @@
+"""The CFL guard: wave speeds of the materials and the time step they allow.
+
+An explicit MPM step is stable while information crosses less than a cell per step,
+(c + |v|_max) dt / dx < 1, with c the material's fastest wave speed: the P wave
+sqrt((lambda + 2 mu) / rho) of an elastic solid, sqrt(K / rho) of the weakly compressible fluid.
+``time.dt = "auto"`` takes dt = cfl * dx / (c + |v|_max) with the CFL number ``time.cfl``
+(default 0.4, a safety factor of 2.5); a given dt whose CFL number exceeds 1 is rejected unless
+``time.allow_unstable = true``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..options import ConfigError
+from .materials import MaterialParams, lame_parameters
+
+CFL_LIMIT = 1.0
+
+
+def wave_speed(model: str, params: MaterialParams, density: float) -> float:
+    """Fastest wave speed of the material (0 without one), length/time."""
+    if model == "elastic":
+        mu, lam = lame_parameters(float(params.youngs_modulus), float(params.poisson_ratio))
+        return math.sqrt((lam + 2 * mu) / density)
+    if model == "fluid_wc":
+        return math.sqrt(float(params.bulk_modulus) / density)
+    return 0.0
+
+
+def resolve_dt(dt, cfl: float, allow_unstable: bool, model: str, params: MaterialParams,
+               particles, dx: float) -> float:
+    """The time step to use: `dt` checked against the CFL limit, or chosen when dt == "auto"."""
+    mass, volume = np.asarray(particles.mass), np.asarray(particles.volume)
+    c = wave_speed(model, params, float(np.max(mass / volume)))
+    v_max = float(np.max(np.linalg.norm(np.asarray(particles.v), axis=-1)))
+    speed = c + v_max
+    if dt == "auto":
+        if speed == 0:
+            raise ConfigError('time.dt = "auto": nothing moves (no material, no initial velocity); '
+                              "give time.dt as a number")
+        return cfl * dx / speed
+    number = speed * dt / dx
+    if number > CFL_LIMIT and not allow_unstable:
+        raise ConfigError(
+            f"time.dt = {dt!r}: CFL number (wave speed {c:.4g} + max speed {v_max:.4g}) x dt / dx = "
+            f"{number:.3g} > {CFL_LIMIT}; allowed: dt <= {CFL_LIMIT * dx / speed:.4g} "
+            '(or time.dt = "auto", or time.allow_unstable = true)'
+        )
+    return float(dt)

@@ -1,0 +1,270 @@
+"""The dynamics step: materials, walls, MLS-MPM, advection, validated against analytic answers."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxapic import SCHEMES, Grid, make_particles
+from jaxapic.cli import main
+from jaxapic.config import load_config
+from jaxapic.experiment import build
+from jaxapic.physics.boundary import Boundary
+from jaxapic.physics.materials import (
+    FixedCorotated,
+    MaterialParams,
+    NeoHookean,
+    WeaklyCompressibleFluid,
+    lame_parameters,
+    polar_rotation,
+)
+from jaxapic.step import initial_state, make_step
+
+MATERIALS = {"fixed_corotated": FixedCorotated(), "neo_hookean": NeoHookean(),
+             "fluid_wc": WeaklyCompressibleFluid()}
+PARAMS = MaterialParams(jnp.asarray(1000.0), jnp.asarray(0.3), jnp.asarray(400.0))
+
+
+def experiment(config: str, *overrides: str):
+    return build(load_config(f"configs/{config}.toml", list(overrides)))
+
+
+# --- materials -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_polar_rotation_is_a_rotation_and_symmetrises(d):
+    F = jnp.eye(d) + 0.3 * jax.random.normal(jax.random.key(d), (d, d))
+    R = polar_rotation(F)
+    np.testing.assert_allclose(R @ R.T, np.eye(d), atol=1e-12)
+    S = R.T @ F
+    np.testing.assert_allclose(S, S.T, atol=1e-12)
+    assert np.linalg.det(R) > 0
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+@pytest.mark.parametrize("d", [2, 3])
+def test_stress_free_at_rest_with_finite_derivatives(name, d):
+    """At F = I, J = 1 (and at repeated singular values) stress vanishes and its derivatives are
+    finite: no SVD division by sigma_i - sigma_j."""
+    m = MATERIALS[name]
+    eye = jnp.eye(d)
+    np.testing.assert_allclose(m.kirchhoff_stress(eye, 1.0, PARAMS), 0, atol=1e-12)
+    for F in (eye, jnp.diag(jnp.array([1.2, 1.2, 0.9][:d]))):
+        dtau = jax.jacfwd(lambda F: m.kirchhoff_stress(F, 1.0, PARAMS))(F)
+        assert np.all(np.isfinite(dtau))
+        assert np.all(np.isfinite(jax.grad(lambda F: m.energy_density(F, 1.0, PARAMS))(F)))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_first_piola_matches_closed_forms(d):
+    F = jnp.eye(d) + 0.2 * jax.random.normal(jax.random.key(7), (d, d))
+    mu, lam = lame_parameters(PARAMS.youngs_modulus, PARAMS.poisson_ratio)
+    J, FinvT = jnp.linalg.det(F), jnp.linalg.inv(F).T
+    fcr = 2 * mu * (F - polar_rotation(F)) + lam * (J - 1) * J * FinvT
+    nh = mu * (F - FinvT) + lam * jnp.log(J) * FinvT
+    for material, P in ((FixedCorotated(), fcr), (NeoHookean(), nh)):
+        np.testing.assert_allclose(jax.grad(material.energy_density)(F, 1.0, PARAMS), P, rtol=1e-10)
+        np.testing.assert_allclose(material.kirchhoff_stress(F, 1.0, PARAMS), P @ F.T, rtol=1e-10)
+    tau = WeaklyCompressibleFluid().kirchhoff_stress(F, 0.9, PARAMS)
+    np.testing.assert_allclose(tau, 400.0 * (0.9 - 1) * np.eye(d), rtol=1e-12)
+
+
+# --- boundaries ----------------------------------------------------------------------------------
+
+
+def test_walls_follow_the_mpm88_convention():
+    """A wall of thickness b acts on node indices < b and > n - b along each axis."""
+    grid = Grid((8, 8), 0.125)
+    v = jnp.stack([jnp.full((8, 8), -1.0), jnp.full((8, 8), 1.0)], -1)  # left and up
+    sticky = Boundary("sticky", 2).apply(v, grid)
+    slip = Boundary("slip", 2).apply(v, grid)
+    separate = Boundary("separate", 2).apply(v, grid)
+    assert np.all(sticky[:2] == 0) and np.all(sticky[7:] == 0) and np.all(sticky[:, 7] == 0)
+    assert np.all(sticky[2:7, 2:7] == v[2:7, 2:7])
+    assert np.all(slip[:2, :, 0] == 0) and np.all(slip[:2, 3, 1] == 1)  # tangential kept
+    assert np.all(slip[7, :, 0] == 0) and np.all(slip[6, 3] == v[6, 3])  # index 6 = n - b: free
+    # separate: only components into the wall go; v_x = -1 points into the low-x wall only
+    assert np.all(separate[:2, 3, 0] == 0) and np.all(separate[7, 3, 0] == -1)
+    assert np.all(separate[3, 7, 1] == 0) and np.all(separate[3, :2, 1] == 1)
+
+
+# --- whole runs ----------------------------------------------------------------------------------
+
+
+def test_vibrating_bar_period_matches_fixed_free_bar():
+    """The tip's period is 4 L / sqrt(E / rho) within 3% (measured: 0.02016 vs 0.02, 0.8%)."""
+    exp = experiment("vibrating_bar", "time.steps=700")
+    run = exp.run()
+    x, t = run.frames["x"], run.frames["time"]
+    tip = x[0, :, 0] > x[0, :, 0].max() - 0.5 * exp.grid.dx
+    u = x[:, tip, 0].mean(axis=1)
+    u = u - u.mean()
+    i = np.where(np.diff(np.sign(u)) != 0)[0]
+    crossings = t[i] - u[i] * (t[i + 1] - t[i]) / (u[i + 1] - u[i])
+    assert len(crossings) >= 4
+    period = 2 * np.mean(np.diff(crossings))
+    expected = 4 * 0.5 / np.sqrt(1e4 / 1.0)
+    assert abs(period - expected) / expected < 0.03, (period, expected)
+
+
+SMALL_DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
+               "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "scene.velocity=[2.0,0.3]",
+               "time.steps=120"]
+
+
+@pytest.mark.parametrize("scheme", list(SCHEMES))
+def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
+    """No gravity, no walls: internal forces sum to zero on the grid, so momentum is conserved to
+    round-off at every step, through the impact."""
+    run = experiment("colliding_disks", *SMALL_DISKS, f"scheme.name={scheme}").run()
+    d = run.diagnostics
+    assert d["out_of_domain"].sum() == 0
+    scale = np.sum(np.asarray(run.particles.mass)) * 2.0
+    np.testing.assert_array_equal(d["mass"], d["mass"][0])
+    assert np.max(np.abs(d["linear_momentum"] - d["linear_momentum"][0])) < 1e-13 * scale
+    assert d["elastic_energy"].max() > 1e-3 * d["kinetic_energy"][0]  # they did collide
+
+
+def test_spinning_disk_keeps_angular_momentum_with_affine_schemes():
+    """Over 1000 steps of a spinning elastic disk (32^2 grid) apic, rpic and mls_mpm keep L to
+    ~1e-15 relative while pic loses all of it (measured: pic 1.0, apic 1.4e-15, rpic 8e-16,
+    mls_mpm 2.7e-16); the test asks for a 1e6 margin."""
+    base = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.radius=0.25", "time.steps=1000"]
+    drift = {}
+    for s in ("pic", "apic", "rpic", "mls_mpm"):
+        L = experiment("spinning_disk", *base, f"scheme.name={s}").run().diagnostics["angular_momentum"]
+        drift[s] = abs(L[-1] - L[0]) / abs(L[0])
+    assert drift["pic"] > 0.5
+    for s in ("apic", "rpic", "mls_mpm"):
+        assert drift[s] < 1e-6 * drift["pic"], drift
+
+
+@pytest.mark.parametrize("scheme", ["pic", "flip", "apic", "mls_mpm"])
+def test_free_fall_accelerates_the_centre_of_mass_at_g(scheme):
+    dt = 2e-4
+    exp = experiment("falling_block", "boundary.kind=none", f"time.dt={dt}", "time.steps=40",
+                     "time.save_every=1", f"scheme.name={scheme}")
+    run = exp.run()
+    m = np.asarray(run.particles.mass)
+    com = np.einsum("p,fpd->fd", m, run.frames["x"]) / m.sum()
+    acceleration = np.diff(com, 2, axis=0) / dt**2
+    np.testing.assert_allclose(acceleration, np.broadcast_to([0.0, -9.8], acceleration.shape), atol=1e-6)
+    np.testing.assert_array_equal(run.diagnostics["mass"], run.diagnostics["mass"][0])
+
+
+def test_particles_leaving_the_grid_are_clamped_and_counted():
+    exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "time.dt=5e-3",
+                     "time.steps=60", "scene.velocity=[0.0,-3.0]")
+    run = exp.run()
+    counts = run.diagnostics["out_of_domain"]
+    assert counts[0] == 0 and counts.sum() > 0
+    lo = exp.grid.lower[1] + 0.5 * exp.grid.dx
+    assert np.all(np.asarray(run.particles.x)[:, 1] >= lo)
+
+
+def test_same_config_and_seed_give_identical_files(tmp_path):
+    args = ["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in SMALL_DISKS), [])]
+    assert main([*args, "--out", str(tmp_path / "a.h5")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b.h5")]) == 0
+    with h5py.File(tmp_path / "a.h5") as a, h5py.File(tmp_path / "b.h5") as b:
+        for group in ("diagnostics", "frames"):
+            for name in a[group]:
+                np.testing.assert_array_equal(a[group][name][()], b[group][name][()])
+
+
+def test_mpm88_float32_agrees_with_float64():
+    runs = {p: experiment("mpm88", f"precision={p}", "time.steps=100").run() for p in ("float32", "float64")}
+    x32, x64 = (runs[p].frames["x"][-1] for p in ("float32", "float64"))
+    assert x32.dtype == np.float32
+    assert np.max(np.abs(x32 - x64)) < 1e-4  # about 1% of a cell (dx = 1/128)
+    k32, k64 = (runs[p].diagnostics["kinetic_energy"] for p in ("float32", "float64"))
+    np.testing.assert_allclose(k32, k64, rtol=1e-3)
+
+
+@pytest.mark.parametrize("model, material", [("elastic", "fixed_corotated"), ("elastic", "neo_hookean"),
+                                             ("fluid_wc", "fixed_corotated")])
+@pytest.mark.parametrize("scheme", ["apic", "mls_mpm"])
+def test_gradients_of_one_step_at_rest_are_finite(model, material, scheme):
+    exp = experiment("falling_block", f"physics.model={model}", f"physics.material={material}",
+                     "scene.velocity=[0.0,0.0]", "scene.count=50", f"scheme.name={scheme}", "time.dt=1e-4")
+    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+    state = initial_state(exp.particles, exp.scheme, exp.grid)
+
+    def loss(particles, params):
+        out = step(eqx.tree_at(lambda s: s.particles, state, particles), params, 1e-4)
+        return jnp.sum(out.particles.x ** 2) + jnp.sum(out.particles.v ** 2) + jnp.sum(out.particles.F)
+
+    grads = jax.grad(loss, argnums=(0, 1))(exp.particles, exp.params)
+    for leaf in jax.tree.leaves(grads):
+        assert np.all(np.isfinite(leaf))
+
+
+def test_new_parameter_values_do_not_recompile():
+    exp = experiment("colliding_disks", *SMALL_DISKS)
+    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+    traced = jax.jit(eqx.debug.assert_max_traces(step, max_traces=1))
+    state = initial_state(exp.particles, exp.scheme, exp.grid)
+    for E, dt, g in ((1e3, 1e-4, 0.0), (2e3, 2e-4, -9.8), (5e2, 5e-5, 1.0)):
+        params = eqx.tree_at(lambda p: (p.material.youngs_modulus, p.gravity), exp.params,
+                             (jnp.asarray(E), jnp.asarray([0.0, g])))
+        traced(state, params, jnp.asarray(dt))
+
+
+def test_non_finite_run_is_an_error_naming_the_step(tmp_path, capsys):
+    out = tmp_path / "nan.h5"
+    code = main(["run", "configs/mpm88.toml", "--set", "time.dt=0.05", "--set", "time.allow_unstable=true",
+                 "--set", "time.steps=40", "--set", "scene.count=256", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "is not finite" in err and "step " in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("override, message", [
+    ("physics.youngs_modulus=0", "physics.youngs_modulus = 0: expected a number > 0"),
+    ("physics.youngs_modulus=-5", "physics.youngs_modulus = -5"),
+    ("physics.bulk_modulus=0", "physics.bulk_modulus = 0"),
+    ("physics.poisson_ratio=0.5", "physics.poisson_ratio = 0.5: expected a number in (-1, 0.5)"),
+    ("physics.poisson_ratio=-1", "physics.poisson_ratio = -1"),
+    ("physics.material=jelly", 'physics.material = "jelly": expected one of "fixed_corotated"'),
+    ("boundary.kind=bouncy", 'boundary.kind = "bouncy": expected one of "none", "sticky"'),
+    ("time.dt=0.01", "CFL number"),
+    ("scheme.kernel=linear", "MLS-MPM needs a constant D_p"),
+])
+def test_bad_dynamics_input(tmp_path, capsys, override, message):
+    out = tmp_path / "bad.h5"
+    overrides = [override] if override.startswith("scheme") else [override, "scheme.name=apic"]
+    if override.startswith("scheme"):
+        overrides.append("scheme.name=mls_mpm")
+    code = main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in overrides), []),
+                 "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err, err
+    assert not out.exists()
+
+
+def test_auto_dt_follows_the_cfl_number():
+    exp = experiment("colliding_disks")
+    mu, lam = lame_parameters(1000.0, 0.3)
+    c = np.sqrt((lam + 2 * mu) / 1.0)
+    assert exp.dt == pytest.approx(0.4 * exp.grid.dx / (c + 0.5))
+
+
+def test_every_config_runs_a_few_steps(tmp_path):
+    from pathlib import Path
+
+    for path in sorted(Path("configs").glob("*.toml")):
+        exp = build(load_config(path, ["time.steps=3"]))
+        run = exp.run()
+        assert run.diagnostics["mass"].shape == (4,), path
+        assert all(np.all(np.isfinite(v)) for v in run.diagnostics.values()), path
+
+
+def test_make_particles_defaults_are_at_rest():
+    p = make_particles(np.zeros((3, 2)))
+    np.testing.assert_array_equal(p.F, np.broadcast_to(np.eye(2), (3, 2, 2)))
+    np.testing.assert_array_equal(p.J, 1.0)
