@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python experiments/conservation_table.py --quick --out results/demo
+	$(BIN)/python experiments/scheme_comparison.py --quick --out results/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q

@@ -34,12 +34,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxapic import KERNELS, SCHEMES, make_scheme  # noqa: E402
+from jaxapic import KERNELS, SCHEMES  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
+from jaxapic.experiment import build  # noqa: E402
 from jaxapic.io import atomic_write  # noqa: E402
-from jaxapic.scenes import build_scene, check_initial_state  # noqa: E402
-from jaxapic.schemes import SchemeParams  # noqa: E402
-from jaxapic.simulate import simulate_round_trips  # noqa: E402
 
 TRIPS = 100
 # The scenes, as --set overrides of the default config, per dimension.
@@ -75,19 +73,14 @@ def changes(d: dict, scales: dict, n: int) -> dict[str, float]:
 
 
 def run_one(scheme_name: str, kernel: str, overrides: list[str]):
-    config = load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}"])
-    grid = config.make_grid()
-    scheme = make_scheme(scheme_name, kernel)
-    particles = build_scene(config.scene.kind, config.scene.params, grid, "float64", config.seed)
-    check_initial_state(particles, grid, scheme.kernel, "conservation_table scene")
-    particles = scheme.prepare(particles)
-    m, x, v = (np.asarray(a) for a in (particles.mass, particles.x, particles.v))
+    """TRIPS round trips of one scheme and kernel: (diagnostics, momentum scales, particle count)."""
+    exp = build(load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}",
+                                               f"time.steps={TRIPS}", f"time.save_every={TRIPS}"]))
+    m, x, v = (np.asarray(a) for a in (exp.particles.mass, exp.particles.x, exp.particles.v))
     speed = np.linalg.norm(v, axis=-1)
     arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)  # about the centre of mass
     scales = {"P": np.sum(m * speed), "L": np.sum(m * arm * speed)}
-    run = simulate_round_trips(scheme, grid, particles, TRIPS, TRIPS,
-                               SchemeParams(flip_ratio=config.scheme.flip_ratio))
-    return run.diagnostics, scales, particles.num
+    return exp.run().diagnostics, scales, exp.particles.num
 
 
 def fmt(value: float, signed: bool = False) -> str:
@@ -101,7 +94,7 @@ def summary_table(rows: list[dict], dims) -> list[str]:
     head = [f"{d}D {scene}: {'ΔL' if c == 'angular momentum' else 'ΔE'}" for d, scene, c in cols]
     lines = ["| scheme | kernel | " + " | ".join(head) + " |", "|---|---|" + "---:|" * len(cols)]
     final = {(r["dim"], r["scene"], r["scheme"], r["kernel"]): r for r in rows if r["trips"] == TRIPS}
-    for name in SCHEMES:
+    for name in (s for s in SCHEMES if s != "mls_mpm"):
         for kernel in KERNELS:
             cells = [fmt(final[d, scene, name, kernel][c], c == "energy") for d, scene, c in cols]
             lines.append(f"| {name} | {kernel} | " + " | ".join(cells) + " |")
@@ -122,6 +115,8 @@ def main(argv=None):
         for scene, overrides in SCENES[d].items():
             for name in SCHEMES:
                 for kernel in KERNELS:
+                    if name == "mls_mpm":  # at dt = 0 it is APIC: nothing new to measure
+                        continue
                     diag, scales, n = run_one(name, kernel, overrides)
                     for trips in (1, TRIPS):
                         rows.append({"dim": d, "scene": scene, "scheme": name, "kernel": kernel,

@@ -268,3 +268,60 @@ def test_make_particles_defaults_are_at_rest():
     p = make_particles(np.zeros((3, 2)))
     np.testing.assert_array_equal(p.F, np.broadcast_to(np.eye(2), (3, 2, 2)))
     np.testing.assert_array_equal(p.J, 1.0)
+
+
+def mpm88_reference(x, v, steps, n_grid=128, dt=2e-4, E=400.0, gravity=9.8, bound=3):
+    """The published mpm88 algorithm (Hu et al. 2018), written out with numpy: MLS-MPM, quadratic
+    kernel, weakly compressible fluid, separating walls. Returns (x, v, C, J)."""
+    dx = 1.0 / n_grid
+    p_vol = (dx * 0.5) ** 2
+    p_mass = p_vol * 1.0
+    n = x.shape[0]
+    C, J = np.zeros((n, 2, 2)), np.ones(n)
+    offsets = [(i, j) for i in range(3) for j in range(3)]
+    for _ in range(steps):
+        base = (x / dx - 0.5).astype(int)
+        fx = x / dx - base
+        w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1) ** 2, 0.5 * (fx - 0.5) ** 2]
+        stress = -dt * 4 * E * p_vol * (J - 1) / dx**2
+        affine = stress[:, None, None] * np.eye(2) + p_mass * C
+        grid_v, grid_m = np.zeros((n_grid, n_grid, 2)), np.zeros((n_grid, n_grid))
+        for i, j in offsets:
+            dpos = (np.array([i, j]) - fx) * dx
+            weight = w[i][:, 0] * w[j][:, 1]
+            node = (base[:, 0] + i, base[:, 1] + j)
+            np.add.at(grid_v, node, weight[:, None] * (p_mass * v + np.einsum("pab,pb->pa", affine, dpos)))
+            np.add.at(grid_m, node, weight * p_mass)
+        has = grid_m > 0
+        grid_v[has] /= grid_m[has][:, None]
+        grid_v[has, 1] -= dt * gravity
+        idx = np.arange(n_grid)
+        for a, index in ((0, idx[:, None]), (1, idx[None, :])):
+            va = grid_v[..., a]
+            va[np.broadcast_to((index < bound), va.shape) & (va < 0)] = 0
+            va[np.broadcast_to((index > n_grid - bound), va.shape) & (va > 0)] = 0
+        new_v, new_C = np.zeros_like(v), np.zeros_like(C)
+        for i, j in offsets:
+            dpos = (np.array([i, j]) - fx) * dx
+            weight = w[i][:, 0] * w[j][:, 1]
+            g_v = grid_v[base[:, 0] + i, base[:, 1] + j]
+            new_v += weight[:, None] * g_v
+            new_C += 4 * weight[:, None, None] * np.einsum("pa,pb->pab", g_v, dpos) / dx**2
+        v, C = new_v, new_C
+        x = x + dt * v
+        J = J * (1 + dt * np.trace(new_C, axis1=1, axis2=2))
+    return x, v, C, J
+
+
+def test_mpm88_config_reproduces_the_published_algorithm():
+    """configs/mpm88.toml is mpm88 step for step: same particles, same 900 steps, same state."""
+    steps = 900
+    exp = experiment("mpm88", "scene.count=512", f"time.steps={steps}", f"time.save_every={steps}")
+    x0, v0 = (np.asarray(a) for a in (exp.particles.x, exp.particles.v))
+    run = exp.run()
+    x, v, C, J = mpm88_reference(x0, v0, steps)
+    np.testing.assert_allclose(np.asarray(run.particles.x), x, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(run.particles.v), v, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(run.particles.C), C, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(run.particles.J), J, atol=1e-12)
+    assert np.abs(v - v0).max() > 1.0  # it hit the floor: the walls and the fluid were exercised

@@ -1,0 +1,115 @@
+"""Every transfer scheme on the same simulations: colliding elastic disks, a spinning elastic disk
+and the mpm88 fluid block, with pic, flip, pic_flip (0.97), rpic, apic and mls_mpm.
+
+For each scene: one figure of total energy (kinetic + affine + elastic + gravitational) and
+angular momentum against time with every scheme on it, one HDF5 file per run (the layout of
+``jaxapic run``), and a table (Markdown and CSV) of the final/initial energy, the angular-momentum
+drift |L_T - L_0| / sum_p m_p |x_p - x_cm| |v_p| (at t = 0), clamped particles, max CFL and wall
+time.
+
+    python experiments/scheme_comparison.py --out results/scheme_comparison [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic import SCHEMES, __version__  # noqa: E402
+from jaxapic.config import load_config, to_toml  # noqa: E402
+from jaxapic.experiment import build  # noqa: E402
+from jaxapic.io import atomic_write, write_run  # noqa: E402
+
+SCENES = {
+    "colliding_disks": ("configs/colliding_disks.toml", []),
+    "spinning_disk": ("configs/spinning_disk.toml", []),
+    "mpm88": ("configs/mpm88.toml", []),
+}
+QUICK = {"colliding_disks": 600, "spinning_disk": 400, "mpm88": 500}
+STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":", "mls_mpm": (0, (5, 1, 1, 1))}
+
+
+def total_energy(d: dict) -> np.ndarray:
+    return (d["kinetic_energy"] + d["affine_kinetic_energy"] + d["potential_energy"]
+            + d.get("elastic_energy", 0.0))
+
+
+def angular_scale(particles) -> float:
+    m, x, v = (np.asarray(a) for a in (particles.mass, particles.x, particles.v))
+    arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)
+    return float(np.sum(m * arm * np.linalg.norm(v, axis=-1)))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/scheme_comparison", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="fewer steps (the make demo run)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+
+    rows = []
+    for scene, (path, overrides) in SCENES.items():
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+        for name in SCHEMES:
+            extra = [f"scheme.name={name}"] + ([f"time.steps={QUICK[scene]}"] if args.quick else [])
+            config = load_config(path, overrides + extra)
+            exp = build(config)
+            start = time.perf_counter()
+            run = exp.run()
+            elapsed = time.perf_counter() - start
+            write_run(out / f"{scene}_{name}.h5", run.diagnostics, run.frames, to_toml(config), __version__)
+            d = run.diagnostics
+            E, L = total_energy(d), d["angular_momentum"]
+            rows.append({
+                "scene": scene, "scheme": name, "steps": config.time.steps, "dt": exp.dt,
+                "particles": exp.particles.num, "final/initial energy": E[-1] / E[0],
+                "angular momentum drift": abs(L[-1] - L[0]) / angular_scale(exp.particles),
+                "out of domain": int(d["out_of_domain"].sum()), "max cfl": float(d["cfl"].max()),
+                "wall s": elapsed,
+            })
+            axes[0].plot(d["time"], E / E[0], linestyle=STYLES[name], lw=2, label=name)
+            axes[1].plot(d["time"], L, linestyle=STYLES[name], lw=2, label=name)
+            print(f"{scene:16s} {name:9s} E_T/E_0 = {rows[-1]['final/initial energy']:.4f}  "
+                  f"ΔL = {rows[-1]['angular momentum drift']:.2e}  {elapsed:.1f} s", flush=True)
+        axes[0].set_title("total energy E / E(0)")
+        axes[1].set_title("angular momentum about the origin")
+        for ax in axes:
+            ax.set_xlabel("time")
+            ax.grid(alpha=0.3)
+        axes[0].legend()
+        fig.suptitle(f"{scene}: {Path(path).name}")
+        fig.tight_layout()
+        with atomic_write(out / f"{scene}.png") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+
+    with atomic_write(out / "scheme_comparison.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| scene | scheme | steps | E_T / E_0 | ΔL | clamped | max CFL | wall s |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['scheme']} | {r['steps']} | {r['final/initial energy']:.4f} | "
+                     f"{r['angular momentum drift']:.1e} | {r['out of domain']} | {r['max cfl']:.3f} | "
+                     f"{r['wall s']:.1f} |")
+    with atomic_write(out / "scheme_comparison.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    print(f"wrote {len(rows)} runs ({out}/<scene>_<scheme>.h5), figures {out}/<scene>.png, "
+          f"table {out / 'scheme_comparison.md'} and {out / 'scheme_comparison.csv'}")
+
+
+if __name__ == "__main__":
+    main()
