@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from jaxapic import KERNELS, SCHEMES  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
+from jaxapic.diagnostics import momentum_scales  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.io import atomic_write  # noqa: E402
 
@@ -76,11 +77,7 @@ def run_one(scheme_name: str, kernel: str, overrides: list[str]):
     """TRIPS round trips of one scheme and kernel: (diagnostics, momentum scales, particle count)."""
     exp = build(load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}",
                                                f"time.steps={TRIPS}", f"time.save_every={TRIPS}"]))
-    m, x, v = (np.asarray(a) for a in (exp.particles.mass, exp.particles.x, exp.particles.v))
-    speed = np.linalg.norm(v, axis=-1)
-    arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)  # about the centre of mass
-    scales = {"P": np.sum(m * speed), "L": np.sum(m * arm * speed)}
-    return exp.run().diagnostics, scales, exp.particles.num
+    return exp.run().diagnostics, momentum_scales(exp.particles), exp.particles.num
 
 
 def fmt(value: float, signed: bool = False) -> str:

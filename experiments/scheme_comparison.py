@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 from jaxapic import SCHEMES, __version__  # noqa: E402
 from jaxapic.config import load_config, to_toml  # noqa: E402
+from jaxapic.diagnostics import momentum_scales  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.io import atomic_write, write_run  # noqa: E402
 
@@ -37,19 +38,13 @@ SCENES = {
     "spinning_disk": ("configs/spinning_disk.toml", []),
     "mpm88": ("configs/mpm88.toml", []),
 }
-QUICK = {"colliding_disks": 600, "spinning_disk": 400, "mpm88": 500}
+QUICK = {"colliding_disks": 1000, "spinning_disk": 400, "mpm88": 800}  # past impact
 STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":", "mls_mpm": (0, (5, 1, 1, 1))}
 
 
 def total_energy(d: dict) -> np.ndarray:
     return (d["kinetic_energy"] + d["affine_kinetic_energy"] + d["potential_energy"]
             + d.get("elastic_energy", 0.0))
-
-
-def angular_scale(particles) -> float:
-    m, x, v = (np.asarray(a) for a in (particles.mass, particles.x, particles.v))
-    arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)
-    return float(np.sum(m * arm * np.linalg.norm(v, axis=-1)))
 
 
 def main(argv=None):
@@ -75,7 +70,7 @@ def main(argv=None):
             rows.append({
                 "scene": scene, "scheme": name, "steps": config.time.steps, "dt": exp.dt,
                 "particles": exp.particles.num, "final/initial energy": E[-1] / E[0],
-                "angular momentum drift": abs(L[-1] - L[0]) / angular_scale(exp.particles),
+                "angular momentum drift": abs(L[-1] - L[0]) / momentum_scales(exp.particles)["L"],
                 "out of domain": int(d["out_of_domain"].sum()), "max cfl": float(d["cfl"].max()),
                 "wall s": elapsed,
             })

@@ -12,6 +12,7 @@ dtype of the state.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .grid import Grid, GridState
@@ -43,6 +44,15 @@ def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel) -> di
         "kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(v * v, axis=-1)),
         "affine_kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(C * B, axis=(-1, -2))),
     }
+
+
+def momentum_scales(particles: Particles) -> dict[str, float]:
+    """Scales to normalise momentum drifts by, for fields whose total P or L is zero:
+    "P" = sum_p m_p |v_p| and "L" = sum_p m_p |x_p - x_cm| |v_p| (host floats)."""
+    m, x, v = (np.asarray(a, np.float64) for a in (particles.mass, particles.x, particles.v))
+    speed = np.linalg.norm(v, axis=-1)
+    arm = np.linalg.norm(x - np.average(x, axis=0, weights=m), axis=-1)
+    return {"P": float(np.sum(m * speed)), "L": float(np.sum(m * arm * speed))}
 
 
 def grid_kinetic_energy(state: GridState) -> Float[Array, ""]:
