@@ -10,6 +10,7 @@ exit status 2 before anything is computed or written.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -17,22 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .options import ConfigError
-
-
-class RunError(RuntimeError):
-    """A run produced non-finite values; the message names the step and the quantity."""
-
-
-def first_non_finite(diagnostics: dict) -> tuple[int, str] | None:
-    """(step, name) of the earliest non-finite diagnostic, or None."""
-    worst = None
-    for name, values in diagnostics.items():
-        bad = ~np.isfinite(np.asarray(values, float).reshape(len(values), -1)).all(axis=1)
-        if bad.any():
-            step = int(np.argmax(bad))
-            if worst is None or step < worst[0]:
-                worst = (step, name)
-    return worst
+from .simulate import NonFiniteError
 
 
 def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Path:
@@ -59,10 +45,8 @@ def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Pa
     start = time.perf_counter()
     run = exp.run()
     elapsed = time.perf_counter() - start
-    bad = first_non_finite(run.diagnostics)
-    if bad is not None:
-        raise RunError(f"step {bad[0]}: {bad[1]} is not finite (NaN or inf); no output written")
-    path = write_run(out, run.diagnostics, run.frames, to_toml(config), __version__)
+    resolved = dataclasses.replace(config, time=dataclasses.replace(config.time, dt=exp.dt))
+    path = write_run(out, run.diagnostics, run.frames, to_toml(resolved), __version__)
     log(summary(run.diagnostics, elapsed))
     log(f"wrote {path} and {path.with_suffix('.xdmf')}")
     return path
@@ -77,7 +61,7 @@ def summary(d: dict, elapsed: float) -> str:
     lines = [f"  {elapsed:.2f} s (compile included); angular momentum {np.round(L0, 12).tolist()} -> "
              f"{np.round(L1, 12).tolist()}, "
              f"total energy change {(energy[-1] - E0) / max(abs(E0), 1e-300):+.3e} (relative), "
-             f"max CFL number {np.max(d['cfl']):.3g}"]
+             f"max |v| dt / dx {np.max(d['cfl']):.3g}"]
     clamped = np.asarray(d["out_of_domain"])
     if clamped.any():
         lines.append(f"  warning: particles left the grid and were clamped back {int(clamped.sum())} times "
@@ -111,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"jaxapic: error: {err}", file=sys.stderr)
         return 2
-    except RunError as err:
-        print(f"jaxapic: run failed: {err}", file=sys.stderr)
+    except NonFiniteError as err:
+        print(f"jaxapic: run failed: {err}; no output written", file=sys.stderr)
         return 1
     return 0
 

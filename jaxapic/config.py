@@ -152,7 +152,11 @@ def parse_config(raw: dict) -> Config:
         make_scheme(values["scheme"]["name"], values["scheme"]["kernel"])
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    scene_raw = dict(raw.get("scene", {}))
+    scene_raw = raw.get("scene", {})
+    if not isinstance(scene_raw, dict):
+        raise ConfigError(f"scene = {scene_raw!r}: expected a table, e.g. [scene] kind = \"rotating_disk\"; "
+                          f"allowed kinds: {', '.join(SCENES)}")
+    scene_raw = dict(scene_raw)
     kind = check_option("scene.kind", scene_raw.pop("kind", "rotating_disk"),
                         Option(None, "str", "", choices=tuple(SCENES)))
     params = check_table("scene", scene_raw, SCENES[kind].options, ndim,

@@ -20,11 +20,6 @@ from .kernels import Kernel, inertia_diagonal
 from .particles import Particles
 from .rotation import axial, cross
 
-PARTICLE_DIAGNOSTICS = (
-    "mass", "linear_momentum", "angular_momentum", "kinetic_energy", "affine_kinetic_energy"
-)
-GRID_DIAGNOSTICS = ("mass", "linear_momentum", "angular_momentum", "kinetic_energy")
-
 
 def _wide(a):
     return a.astype(jnp.result_type(float))
@@ -56,8 +51,8 @@ def momentum_scales(particles: Particles) -> dict[str, float]:
 
 
 def grid_kinetic_energy(state: GridState) -> Float[Array, ""]:
-    """sum_i 1/2 m_i |v_i|^2 in the state's dtype."""
-    return 0.5 * jnp.sum(state.mass[..., None] * state.velocity**2)
+    """sum_i 1/2 m_i |v_i|^2, accumulated in float64 when x64 is enabled."""
+    return 0.5 * jnp.sum(_wide(state.mass)[..., None] * _wide(state.velocity) ** 2)
 
 
 def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..."]]:

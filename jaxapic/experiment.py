@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 
 from .config import Config
 from .grid import Grid
+from .options import ConfigError
 from .particles import Particles
 from .physics.boundary import Boundary
 from .physics.materials import MaterialParams
@@ -55,6 +57,9 @@ def make_params(config: Config, dtype) -> Params:
 
 def build(config: Config) -> Experiment:
     """Validate the scene against the grid and resolve dt; raises ConfigError on bad input."""
+    if config.precision == "float64" and not jax.config.jax_enable_x64:
+        raise ConfigError('precision = "float64" needs 64-bit JAX: call '
+                          'jax.config.update("jax_enable_x64", True) first (the jaxapic command does)')
     grid = config.make_grid()
     scheme = make_scheme(config.scheme.name, config.scheme.kernel)
     physics = Physics(config.physics.model, config.physics.material)

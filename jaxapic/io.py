@@ -88,6 +88,8 @@ def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Partic
             raise ConfigError(
                 f"{path}: /particles/{name}[{first}] = {arrays[name][first]}; must be > 0"
             )
+    if "F" in arrays:  # J = det F unless the file says otherwise
+        arrays["J"] = np.linalg.det(arrays["F"])
     return make_particles(dtype=dtype, **arrays)
 
 

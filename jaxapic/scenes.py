@@ -6,7 +6,8 @@ RPIC keeps its skew part, see ``TransferScheme.prepare``). Lengths default to fr
 grid's extent, so every scene fits any grid.
 
     rotating_disk  a disk (2D) or ball (3D) in rigid rotation: v = v0 + omega x (x - centre)
-    taylor_green   the periodic Taylor-Green vortex field filling a box
+    taylor_green   the periodic Taylor-Green vortex field filling a box (divergence-free when the
+                   box is a square / cube: the wavenumber 2 pi / side is per axis)
     box            a box of particles moving with a uniform velocity
     colliding_disks  two elastic disks (3D: balls) flying at each other (Sulsky et al. 1995)
     falling_block  particles uniform at random in a box with an initial velocity (as in mpm88)

@@ -25,6 +25,21 @@ from .schemes import SchemeParams, TransferScheme
 from .step import Params, Physics, State, initial_state, make_step
 
 
+class NonFiniteError(RuntimeError):
+    """A run produced NaN or inf; the message names the first step and quantity."""
+
+
+def first_non_finite(diagnostics: dict) -> tuple[int, str] | None:
+    """(step, name) of the earliest non-finite diagnostic, or None."""
+    worst = None
+    for name, values in diagnostics.items():
+        values = np.asarray(values, float)
+        bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+        if bad.any() and (worst is None or int(np.argmax(bad)) < worst[0]):
+            worst = (int(np.argmax(bad)), name)
+    return worst
+
+
 class Run(NamedTuple):
     """The result of a run.
 
@@ -82,7 +97,7 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
     p = state.particles
     diag = particle_diagnostics(p, grid, scheme.kernel)
     wide = jnp.result_type(float)
-    diag["grid_kinetic_energy"] = state.grid_kinetic_energy.astype(wide)
+    diag["grid_kinetic_energy"] = state.grid_kinetic_energy
     gravity = jnp.asarray(params.gravity, wide)
     diag["potential_energy"] = -jnp.sum(p.mass.astype(wide) * (p.x.astype(wide) @ gravity))
     material = physics.constitutive
@@ -114,7 +129,8 @@ def _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_ev
 
 
 def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
-             particles: Particles, params: Params, dt, steps: int, save_every: int | None = None) -> Run:
+             particles: Particles, params: Params, dt, steps: int, save_every: int | None = None,
+             check_finite: bool = True) -> Run:
     """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)`` in one jit.
 
     `particles` should come from ``scheme.prepare``. `params` and `dt` are traced: new values reuse
@@ -122,7 +138,8 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     angular_momentum, kinetic_energy, affine_kinetic_energy, grid_kinetic_energy (of the updated
     grid each state came from; step 0: the P2G of the initial state), potential_energy
     (-sum m g.x), elastic_energy (with a material), out_of_domain (particles clamped in that step)
-    and cfl (max |v| dt / dx).
+    and cfl (max |v| dt / dx). With `check_finite` a NaN or inf in any diagnostic (they cover x, v,
+    C, F and J) raises NonFiniteError naming the first step and quantity.
     """
     save_every = save_every or max(steps, 1)
     state = initial_state(particles, scheme, grid)
@@ -130,6 +147,9 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     dt = float(dt)
     diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
     diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
+    bad = first_non_finite(diagnostics) if check_finite else None
+    if bad is not None:
+        raise NonFiniteError(f"step {bad[0]} (t = {bad[0] * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
     saved = frame_steps(steps, save_every)
     frames = {"step": saved, "time": saved * dt, **{k: np.asarray(v) for k, v in frames.items()}}
     return Run(last.particles, diagnostics, frames)

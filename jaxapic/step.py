@@ -32,7 +32,6 @@ from .schemes.base import (
     TransferScheme,
     gather_from_nodes,
     gradient_of_interpolant,
-    p2g_scatter,
     safe_divide,
 )
 
@@ -84,7 +83,8 @@ class State(eqx.Module):
         step: steps taken, () int.
         time: simulated time, ().
         out_of_domain: particles clamped back into the grid during the last step, () int.
-        grid_kinetic_energy: sum_i 1/2 m_i |v_i|^2 of the last step's updated grid, ().
+        grid_kinetic_energy: sum_i 1/2 m_i |v_i|^2 of the last step's updated grid, () (float64
+            when x64 is enabled).
     """
 
     particles: Particles
@@ -113,7 +113,8 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
     material = physics.constitutive
     mls = scheme.force_form == "mls"
     lo, hi = inside_bounds(grid, scheme.kernel)
-    margin = 1e-3 * grid.dx  # keep clamped particles strictly inside [lo, hi)
+    margin = 1e-3 * grid.dx  # clamp strictly inside [lo, hi), clear of rounding in floor(X - shift)
+    lo, hi = lo + margin, hi - margin
 
     def step(state: State, params: Params, dt) -> State:
         p = state.particles
@@ -121,12 +122,10 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
         st = stencil(p.x, grid, scheme.kernel)
         with jax.named_scope("p2g"):
             tau = particle_stress(material, p, params.material)
-            affine = None
-            if scheme.affine != "none":
-                affine = p.mass[:, None, None] * scheme.project_affine(p.C)
+            stress = None
             if mls and tau is not None:
-                affine = affine + mls_stress_momentum(tau, p.volume, dt, scheme.kernel, grid)
-            before = p2g_scatter(st, p.mass, p.v, affine, grid)
+                stress = mls_stress_momentum(tau, p.volume, dt, scheme.kernel, grid)
+            before = scheme.p2g(p, grid, params.scheme, st=st, extra_affine_momentum=stress)
         with jax.named_scope("grid_update"):
             acceleration = jnp.broadcast_to(jnp.asarray(params.gravity, p.x.dtype), before.velocity.shape)
             if tau is not None and not mls:
@@ -135,18 +134,18 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
             velocity = jnp.where(before.mass[..., None] > 0, before.velocity + dt * acceleration, 0.0)
             after = GridState(before.mass, boundary.apply(velocity, grid))
         with jax.named_scope("g2p"):
-            v, C = scheme.g2p_velocity(p, st, before, after, params.scheme)
+            moved = scheme.g2p(p, before, after, grid, params.scheme, st=st)
+            v, C = moved.v, moved.C
             grad_v = C if mls else gradient_of_interpolant(st, gather_from_nodes(after.velocity, st))
             eye = jnp.eye(grid.ndim, dtype=p.x.dtype)
             F = (eye + dt * grad_v) @ p.F
             J = p.J * (1 + dt * jnp.trace(grad_v, axis1=-2, axis2=-1))
         with jax.named_scope("advect"):
             x = p.x + dt * v
-            clamped = jnp.clip(x, jnp.asarray(lo, x.dtype), jnp.asarray(hi - margin, x.dtype))
+            clamped = jnp.clip(x, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
             out = jnp.sum(jnp.any(clamped != x, axis=-1)).astype(jnp.int32)
         particles = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p, (clamped, v, C, F, J))
-        grid_ke = grid_kinetic_energy(after).astype(p.x.dtype)
-        return State(particles, state.step + 1, state.time + dt, out, grid_ke)
+        return State(particles, state.step + 1, state.time + dt, out, grid_kinetic_energy(after))
 
     return step
 

@@ -153,6 +153,7 @@ def _write_bad_init(path, kind):
         (["--set", "grid.dx=-0.1"], None, "grid.dx = -0.1"),
         (["--set", "scene.radius=0.5"], None, "stencil reaching outside the grid"),
         (["--set", "scene.colour=1"], None, "scene.colour: unknown key"),
+        (["--set", "scene=box"], None, "scene = 'box': expected a table"),
         (["--set", "physics.model=incompressible"], None, "not available yet"),
         ([], "nan", "/particles/x has 1 non-finite values"),
         ([], "missing", "/particles/mass is missing"),

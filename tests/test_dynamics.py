@@ -325,3 +325,39 @@ def test_mpm88_config_reproduces_the_published_algorithm():
     np.testing.assert_allclose(np.asarray(run.particles.C), C, atol=1e-7)
     np.testing.assert_allclose(np.asarray(run.particles.J), J, atol=1e-12)
     assert np.abs(v - v0).max() > 1.0  # it hit the floor: the walls and the fluid were exercised
+
+
+def test_cfl_guard_uses_the_fastest_wave():
+    """The lightest particles carry the fastest wave: dt = "auto" and the guard use min density."""
+    from jaxapic.physics.stability import resolve_dt
+
+    p = make_particles(np.zeros((2, 2)), mass=np.array([1.0, 1000.0]), volume=1.0)
+    dt = resolve_dt("auto", 0.4, False, "fluid_wc", PARAMS, p, 0.01)
+    assert dt == pytest.approx(0.4 * 0.01 / np.sqrt(400.0 / 1.0))
+    with pytest.raises(ValueError, match="CFL number"):
+        resolve_dt(2 * 0.01 / 20.0, 0.4, False, "fluid_wc", PARAMS, p, 0.01)
+
+
+def test_clamped_particles_stay_valid_initial_states():
+    """After clamping, every particle still passes the initial-state check (no stencil node
+    outside the grid through rounding), on a grid with an awkward origin and spacing."""
+    from jaxapic.scenes import check_initial_state
+
+    exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "grid.shape=[32,32]",
+                     "grid.dx=0.07", "grid.origin=[-1.3,-1.3]", "scene.lo=[-0.5,-0.5]", "scene.hi=[0.2,0.2]",
+                     "time.dt=0.015", "time.steps=80", "scene.velocity=[-3.0,-3.0]")
+    run = exp.run()
+    assert run.diagnostics["out_of_domain"].sum() > 0
+    check_initial_state(run.particles, exp.grid, exp.scheme.kernel, "final state")
+
+
+def test_stored_config_records_the_dt_used(tmp_path):
+    out = tmp_path / "auto.h5"
+    assert main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in SMALL_DISKS), []),
+                 "--set", "time.steps=2", "--out", str(out)]) == 0
+    with h5py.File(out) as f:
+        path = tmp_path / "stored.toml"
+        path.write_text(f.attrs["config"])
+        stored = load_config(path)
+        assert isinstance(stored.time.dt, float) and stored.time.dt > 0
+        assert f["diagnostics/time"][1] == pytest.approx(stored.time.dt)

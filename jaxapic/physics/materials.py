@@ -40,8 +40,9 @@ def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
     singular values."""
     if F.shape[-1] == 2:
         c, s = F[0, 0] + F[1, 1], F[1, 0] - F[0, 1]
-        norm = jnp.sqrt(c * c + s * s)
-        c, s = c / norm, s / norm
+        degenerate = c * c + s * s == 0  # F = [[a, b], [b, -a]]: any rotation is closest; take I
+        norm = jnp.sqrt(jnp.where(degenerate, 1.0, c * c + s * s))
+        c, s = jnp.where(degenerate, 1.0, c / norm), jnp.where(degenerate, 0.0, s / norm)
         return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
     def body(_, X):

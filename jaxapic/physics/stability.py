@@ -34,7 +34,7 @@ def resolve_dt(dt, cfl: float, allow_unstable: bool, model: str, params: Materia
                particles, dx: float) -> float:
     """The time step to use: `dt` checked against the CFL limit, or chosen when dt == "auto"."""
     mass, volume = np.asarray(particles.mass), np.asarray(particles.volume)
-    c = wave_speed(model, params, float(np.max(mass / volume)))
+    c = wave_speed(model, params, float(np.min(mass / volume)))  # the lightest carries the fastest wave
     v_max = float(np.max(np.linalg.norm(np.asarray(particles.v), axis=-1)))
     speed = c + v_max
     if dt == "auto":

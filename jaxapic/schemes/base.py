@@ -126,20 +126,25 @@ class TransferScheme:
     def stencil(self, particles: Particles, grid: Grid) -> Stencil:
         return stencil(particles.x, grid, self.kernel)
 
-    def p2g(self, particles: Particles, grid: Grid, params: SchemeParams | None = None) -> GridState:
-        """Particle-to-grid transfer: node mass and velocity."""
+    def p2g(self, particles: Particles, grid: Grid, params: SchemeParams | None = None, *,
+            st: Stencil | None = None, extra_affine_momentum=None) -> GridState:
+        """Particle-to-grid transfer: node mass and velocity.
+
+        `st` reuses a stencil of ``particles.x``; `extra_affine_momentum` (n, d, d) joins the
+        affine momentum m_p C_p (MLS-MPM's stress impulse, see ``physics.forces``)."""
         with jax.named_scope(f"{self.name}_p2g"):
-            st = self.stencil(particles, grid)
-            affine = None
+            st = self.stencil(particles, grid) if st is None else st
+            affine = extra_affine_momentum
             if self.affine != "none":
-                affine = particles.mass[:, None, None] * self.project_affine(particles.C)
+                own = particles.mass[:, None, None] * self.project_affine(particles.C)
+                affine = own if affine is None else own + affine
             return p2g_scatter(st, particles.mass, particles.v, affine, grid)
 
     def g2p(self, particles: Particles, before: GridState, after: GridState, grid: Grid,
-            params: SchemeParams | None = None) -> Particles:
+            params: SchemeParams | None = None, *, st: Stencil | None = None) -> Particles:
         """Grid-to-particle transfer: new v and C (positions are advected by the step)."""
         with jax.named_scope(f"{self.name}_g2p"):
-            st = self.stencil(particles, grid)
+            st = self.stencil(particles, grid) if st is None else st
             v, C = self.g2p_velocity(particles, st, before, after, params or SchemeParams())
             return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
 
