@@ -129,11 +129,17 @@ class Stencil(eqx.Module):
     inertia: Float[Array, "n d"]
 
 
-def _stencil_one(x: Float[Array, " d"], grid: Grid, kernel: Kernel, offsets: np.ndarray):
-    d = grid.ndim
+def cell_coordinates(x: Float[Array, "... d"], grid: Grid, kernel: Kernel):
+    """(base, f): the first stencil node floor(X - shift) along each axis (as floats) and the
+    position relative to it, f = X - base, with X = (x - origin) / dx in grid units."""
     X = (x - jnp.asarray(grid.origin, x.dtype)) / grid.dx
     base = jnp.floor(X - kernel.shift)
-    f = X - base  # (d,)
+    return base, X - base
+
+
+def _stencil_one(x: Float[Array, " d"], grid: Grid, kernel: Kernel, offsets: np.ndarray):
+    d = grid.ndim
+    base, f = cell_coordinates(x, grid, kernel)  # (d,) each
     w1 = kernel.weights_1d(f)  # (d, k)
     dw1 = kernel.dweights_1d(f) / grid.dx
     axes = np.arange(d)
@@ -174,14 +180,12 @@ def stencil(x: Float[Array, "n d"], grid: Grid, kernel: Kernel) -> Stencil:
 
 def inertia_diagonal(x: Float[Array, "n d"], grid: Grid, kernel: Kernel) -> Float[Array, "n d"]:
     """Diagonal of D_p for particles at x without building their stencils, (n, d), length^2."""
-    X = (x - jnp.asarray(grid.origin, x.dtype)) / grid.dx
-    return kernel.inertia_1d(X - jnp.floor(X - kernel.shift)) * grid.dx**2
+    return kernel.inertia_1d(cell_coordinates(x, grid, kernel)[1]) * grid.dx**2
 
 
 def stencil_inside(x: Float[Array, "n d"], grid: Grid, kernel: Kernel) -> Bool[Array, " n"]:
     """Whether every node of each particle's stencil lies inside the grid, (n,) bool."""
-    X = (x - jnp.asarray(grid.origin, x.dtype)) / grid.dx
-    first = jnp.floor(X - kernel.shift)
+    first = cell_coordinates(x, grid, kernel)[0]
     last = first + kernel.order
     return jnp.all((first >= 0) & (last <= jnp.asarray(grid.shape) - 1), axis=-1)
 
