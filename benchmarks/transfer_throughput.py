@@ -1,6 +1,7 @@
 """Throughput of one P2G -> G2P round trip per scheme x kernel, with compile time apart.
 
-Each case is jit-compiled once (``lower().compile()``, timed separately), then run `--repeats`
+mls_mpm is left out: without stress its transfers are APIC's. Each case is jit-compiled once
+(``lower().compile()``, timed separately), then run `--repeats`
 times with ``block_until_ready``; the median is reported, with the ratio to PIC of the same
 kernel and dimension measured in the same process.
 
@@ -52,6 +53,8 @@ def main(argv=None):
     for kernel in KERNELS:
         baseline = None
         for name in SCHEMES:
+            if name == "mls_mpm":  # its round trip is APIC's; it differs only in the stress term
+                continue
             scheme = make_scheme(name, kernel)
             p = scheme.prepare(particles)
             start = time.perf_counter()
