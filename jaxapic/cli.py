@@ -1,6 +1,9 @@
 """The ``jaxapic`` command (also ``python -m jaxapic``).
 
     jaxapic run CONFIG.toml [--set KEY=VALUE ...] [--init INIT.h5] [--out OUT.h5]
+    jaxapic plot OUT.h5 [OUT2.h5 ...] --out FIG.png
+    jaxapic render OUT.h5 --out ANIM.gif     (or .mp4 when an ffmpeg encoder is present)
+    jaxapic info OUT.h5
     jaxapic config [--describe]
 
 Bad input (config keys, scene, initial-state file) is reported as ``jaxapic: error: ...`` with
@@ -78,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a config key, e.g. --set scheme.name=pic (repeatable)")
     run.add_argument("--init", metavar="INIT.h5", help="initial-state file (sets scene.kind = file)")
     run.add_argument("--out", metavar="OUT.h5", help="output file (default results/<config>.h5)")
+    plot = sub.add_parser("plot", help="energy and momentum of one or more runs over time")
+    plot.add_argument("runs", nargs="+", metavar="OUT.h5")
+    plot.add_argument("--out", required=True, metavar="FIG.png")
+    render = sub.add_parser("render", help="animate a run's particles, coloured by speed")
+    render.add_argument("run", metavar="OUT.h5")
+    render.add_argument("--out", required=True, metavar="ANIM.gif")
+    info = sub.add_parser("info", help="config, dataset shapes and final diagnostics of a run")
+    info.add_argument("run", metavar="OUT.h5")
     cfg = sub.add_parser("config", help="document the config keys")
     cfg.add_argument("--describe", action="store_true", help="print every key as a Markdown table")
     return parser
@@ -88,6 +99,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             execute_run(args.config, args.set, args.init, args.out)
+        elif args.command in ("plot", "render", "info"):
+            from . import plotting
+
+            runs = args.runs if args.command == "plot" else [args.run]
+            missing = [r for r in runs if not Path(r).is_file()]
+            if missing:
+                raise ConfigError(f"{missing[0]}: no such output file")
+            if args.command == "plot":
+                print(f"wrote {plotting.plot_runs(runs, args.out)}")
+            elif args.command == "render":
+                print(f"wrote {plotting.render_run(args.run, args.out)}")
+            else:
+                print(plotting.describe_run(args.run))
         elif args.command == "config":
             from .config import describe
 

@@ -32,7 +32,7 @@ def atomic_write(path: str | os.PathLike):
     """Yield a temporary path beside `path`; rename it to `path` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")  # keeps the suffix
     try:
         yield tmp
         os.replace(tmp, path)

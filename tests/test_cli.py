@@ -170,7 +170,7 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, capsys, args, i
     assert code == 2
     assert message in err, err
     assert not out.exists() and not out.with_suffix(".xdmf").exists()
-    assert not list(tmp_path.glob(".out.h5*"))
+    assert not list(tmp_path.glob(".*partial*"))
 
 
 def test_dimension_mismatch_between_grid_and_particles(tmp_path, capsys):

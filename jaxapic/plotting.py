@@ -1,0 +1,123 @@
+"""Figures and animations of run output files (matplotlib only).
+
+    plot_runs(paths, out)     energy and momentum against time, several runs overlaid
+    render_run(path, out)     particles coloured by speed, one frame per saved frame (GIF, or MP4
+                              when an ffmpeg encoder is present); 3D runs are projected on x-y
+    describe_run(path)        the text of ``jaxapic info``
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from .io import atomic_write, read_run
+from .options import ConfigError
+
+
+def _label(run: dict, path: Path) -> str:
+    config = tomllib.loads(run["attrs"].get("config", ""))
+    scheme = config.get("scheme", {})
+    name = scheme.get("name", "?")
+    if name == "pic_flip":
+        name += f" {scheme.get('flip_ratio')}"
+    return f"{name} ({path.stem})"
+
+
+def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
+    """Total energy and its parts, angular and linear momentum over time, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    (ax_total, ax_parts), (ax_L, ax_P) = axes
+    for index, path in enumerate(map(Path, paths)):
+        run = read_run(path)
+        d, label = run["diagnostics"], _label(run, path)
+        t = d["time"]
+        parts = {k: d[k] for k in ("kinetic_energy", "affine_kinetic_energy", "elastic_energy",
+                                   "potential_energy") if k in d}
+        total = sum(parts.values())
+        (line,) = ax_total.plot(t, total, label=label)
+        for (name, values), style in zip(parts.items(), ("-", ":", "--", "-."), strict=False):
+            ax_parts.plot(t, values, style, color=line.get_color(),  # colours name the runs
+                          label=name.replace("_", " ") if index == 0 else None)
+        L = d["angular_momentum"]
+        ax_L.plot(t, L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=line.get_color(), label=label)
+        ax_P.plot(t, np.linalg.norm(d["linear_momentum"], axis=-1), color=line.get_color(), label=label)
+    titles = ("total energy (kinetic + affine + elastic + potential)", "energy parts",
+              "angular momentum about the origin (3D: |L|)", "|linear momentum|")
+    for ax, title in zip(axes.flat, titles, strict=True):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("time")
+        ax.grid(alpha=0.3)
+    ax_total.legend(fontsize=8)
+    ax_parts.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_write(out) as tmp:
+        fig.savefig(tmp, dpi=110, format=out.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return out
+
+
+def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:
+    """Animate the particle frames, coloured by speed (GIF; MP4 needs an ffmpeg encoder)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    path, out = Path(path), Path(out)
+    run = read_run(path)
+    x, v, t = run["frames"]["x"], run["frames"]["v"], run["frames"]["time"]
+    speed = np.linalg.norm(v, axis=-1)
+    if out.suffix == ".mp4":
+        if not animation.FFMpegWriter.isAvailable():
+            raise ConfigError(f"--out {out}: no ffmpeg encoder found for .mp4; use a .gif name")
+        writer = animation.FFMpegWriter(fps=fps)
+    elif out.suffix == ".gif":
+        writer = animation.PillowWriter(fps=fps)
+    else:
+        raise ConfigError(f"--out {out}: expected a .gif or .mp4 file name")
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    lo, hi = x[..., :2].min(axis=(0, 1)), x[..., :2].max(axis=(0, 1))
+    pad = 0.05 * (hi - lo).max()
+    ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad), aspect="equal")
+    points = ax.scatter(x[0, :, 0], x[0, :, 1], c=speed[0], s=2, cmap="viridis",
+                        vmin=0, vmax=max(float(speed.max()), 1e-12))
+    fig.colorbar(points, ax=ax, label="speed")
+    title = ax.set_title("")
+    note = " (x-y projection)" if x.shape[-1] == 3 else ""
+
+    def draw(f):
+        points.set_offsets(x[f, :, :2])
+        points.set_array(speed[f])
+        title.set_text(f"{_label(run, path)}  t = {t[f]:.4g}{note}")
+        return points, title
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(t), blit=False)
+    with atomic_write(out) as tmp:
+        anim.save(str(tmp), writer=writer)
+    plt.close(fig)
+    return out
+
+
+def describe_run(path: str | Path) -> str:
+    """The resolved config, the datasets' shapes and the final diagnostics of an output file."""
+    run = read_run(path)
+    lines = [f"# {path} (jaxapic {run['attrs'].get('jaxapic_version', '?')})", "",
+             run["attrs"].get("config", "").rstrip(), "", "# datasets"]
+    for group in ("diagnostics", "frames"):
+        for name, value in run[group].items():
+            lines.append(f"/{group}/{name}  {value.dtype} {value.shape}")
+    lines += ["", "# final diagnostics (initial -> final)"]
+    for name, value in run["diagnostics"].items():
+        first, last = np.asarray(value[0]), np.asarray(value[-1])
+        lines.append(f"{name}: {np.array2string(first, precision=6)} -> {np.array2string(last, precision=6)}")
+    return "\n".join(lines)

@@ -1,0 +1,54 @@
+"""`jaxapic plot`, `render` and `info` on real output files."""
+
+from __future__ import annotations
+
+import pytest
+from PIL import Image
+
+from jaxapic.cli import main
+
+SETS = ["grid.shape=[32,32]", "grid.dx=0.03125", "time.steps=20", "time.save_every=5"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("runs")
+    paths = []
+    for scheme in ("pic", "apic"):
+        out = folder / f"{scheme}.h5"
+        args = sum((["--set", s] for s in [*SETS, f"scheme.name={scheme}"]), [])
+        assert main(["run", "configs/spinning_disk.toml", *args, "--out", str(out)]) == 0
+        paths.append(out)
+    return paths
+
+
+def test_plot_overlays_runs(runs, tmp_path, capsys):
+    fig = tmp_path / "fig.png"
+    assert main(["plot", *map(str, runs), "--out", str(fig)]) == 0
+    assert f"wrote {fig}" in capsys.readouterr().out
+    with Image.open(fig) as im:
+        assert im.format == "PNG" and im.size[0] > 500
+
+
+def test_render_writes_one_gif_frame_per_saved_frame(runs, tmp_path):
+    gif = tmp_path / "anim.gif"
+    assert main(["render", str(runs[1]), "--out", str(gif)]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames == 5  # steps 0, 5, 10, 15, 20
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_info_prints_config_shapes_and_final_values(runs, capsys):
+    assert main(["info", str(runs[0])]) == 0
+    out = capsys.readouterr().out
+    assert 'name = "pic"' in out and "/frames/x" in out and "kinetic_energy:" in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["plot", "nope.h5", "--out", "x.png"], "nope.h5: no such output file"),
+    (["render", "RUN", "--out", "anim.avi"], "expected a .gif or .mp4 file name"),
+])
+def test_bad_plot_input(runs, tmp_path, capsys, args, message):
+    args = [str(runs[0]) if a == "RUN" else a for a in args]
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
