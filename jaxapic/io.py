@@ -5,7 +5,7 @@ Layouts are the public contract of DESIGN.md Sec. 4:
     initial state   /particles/{x (N,d), v (N,d), mass (N,), volume (N,)}, optional C, F (N,d,d)
     run output      /diagnostics/<name> (T, ...) float64, T = steps + 1
                     /frames/{step (F,), time (F,), x (F,N,d), v (F,N,d), C (F,N,d,d)}
-                    root attributes: config (resolved TOML), jaxapic_version
+                    root attributes: config (resolved TOML), jaxapic_version, complete (set last)
 
 Every file is written to a temporary name in the same folder and renamed into place, so a crash
 never leaves a half-written file under the final name.
@@ -154,6 +154,7 @@ def write_run(path: str | os.PathLike, diagnostics: dict[str, np.ndarray],
                 f[f"/frames/{name}"] = np.asarray(value)
             f.attrs["config"] = config_text
             f.attrs["jaxapic_version"] = version
+            f.attrs["complete"] = True  # set last: a file without it was cut short
     with atomic_write(path.with_suffix(".xdmf")) as tmp:
         tmp.write_text(_xdmf(path.name, frames))
     return path

@@ -72,7 +72,7 @@ def test_output_layout(tmp_path):
         assert frames["x"].shape == (4, N, 2) and frames["v"].shape == (4, N, 2)
         assert frames["C"].shape == (4, N, 2, 2) and frames["time"].shape == (4,)
         config_text = f.attrs["config"]
-        assert f.attrs["jaxapic_version"]
+        assert f.attrs["jaxapic_version"] and f.attrs["complete"]
     # the stored config is the resolved one and reloads to the same values
     stored = tmp_path / "stored.toml"
     stored.write_text(config_text)
