@@ -25,11 +25,10 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from jaxapic import SCHEMES, __version__  # noqa: E402
 from jaxapic.config import load_config, to_toml  # noqa: E402
-from jaxapic.diagnostics import momentum_scales  # noqa: E402
+from jaxapic.diagnostics import momentum_scales, total_energy  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.io import atomic_write, write_run  # noqa: E402
 
@@ -40,11 +39,6 @@ SCENES = {
 }
 QUICK = {"colliding_disks": 1000, "spinning_disk": 400, "mpm88": 800}  # past impact
 STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":", "mls_mpm": (0, (5, 1, 1, 1))}
-
-
-def total_energy(d: dict) -> np.ndarray:
-    return (d["kinetic_energy"] + d["affine_kinetic_energy"] + d["potential_energy"]
-            + d.get("elastic_energy", 0.0))
 
 
 def main(argv=None):

@@ -1,6 +1,7 @@
 """The ``jaxapic`` command (also ``python -m jaxapic``).
 
     jaxapic run CONFIG.toml [--set KEY=VALUE ...] [--init INIT.h5] [--out OUT.h5]
+    jaxapic sweep CONFIG.toml --over KEY=V1,V2,... [--over ...] [--set KEY=VALUE ...] --out DIR
     jaxapic plot OUT.h5 [OUT2.h5 ...] --out FIG.png
     jaxapic render OUT.h5 --out ANIM.gif     (or .mp4 when an ffmpeg encoder is present)
     jaxapic info OUT.h5
@@ -13,13 +14,13 @@ exit status 2 before anything is computed or written.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .diagnostics import total_energy
 from .options import ConfigError
 from .simulate import NonFiniteError
 
@@ -48,8 +49,7 @@ def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Pa
     start = time.perf_counter()
     run = exp.run()
     elapsed = time.perf_counter() - start
-    resolved = dataclasses.replace(config, time=dataclasses.replace(config.time, dt=exp.dt))
-    path = write_run(out, run.diagnostics, run.frames, to_toml(resolved), __version__)
+    path = write_run(out, run.diagnostics, run.frames, to_toml(exp.resolved_config), __version__)
     log(summary(run.diagnostics, elapsed))
     log(f"wrote {path} and {path.with_suffix('.xdmf')}")
     return path
@@ -58,8 +58,7 @@ def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Pa
 def summary(d: dict, elapsed: float) -> str:
     """One paragraph: wall time, angular momentum and energy drift, clamped particles, max CFL."""
     L0, L1 = np.atleast_1d(d["angular_momentum"][0]), np.atleast_1d(d["angular_momentum"][-1])
-    energy = d["kinetic_energy"] + d["affine_kinetic_energy"] + d["potential_energy"]
-    energy = energy + d.get("elastic_energy", 0.0)
+    energy = total_energy(d)
     E0 = energy[0]
     lines = [f"  {elapsed:.2f} s (compile included); angular momentum {np.round(L0, 12).tolist()} -> "
              f"{np.round(L1, 12).tolist()}, "
@@ -81,6 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a config key, e.g. --set scheme.name=pic (repeatable)")
     run.add_argument("--init", metavar="INIT.h5", help="initial-state file (sets scene.kind = file)")
     run.add_argument("--out", metavar="OUT.h5", help="output file (default results/<config>.h5)")
+    sweep = sub.add_parser("sweep", help="run the cartesian product of swept values, batched")
+    sweep.add_argument("config", help="TOML config file")
+    sweep.add_argument("--over", action="append", default=[], metavar="KEY=V1,V2,...",
+                       help="a key and its values (repeatable; the runs are the cartesian product)")
+    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    sweep.add_argument("--out", required=True, metavar="DIR", help="folder for run_*.h5 and summary.*")
     plot = sub.add_parser("plot", help="energy and momentum of one or more runs over time")
     plot.add_argument("runs", nargs="+", metavar="OUT.h5")
     plot.add_argument("--out", required=True, metavar="FIG.png")
@@ -99,6 +104,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             execute_run(args.config, args.set, args.init, args.out)
+        elif args.command == "sweep":
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+            from .sweep import run_sweep
+
+            run_sweep(args.config, args.set, args.over, args.out)
         elif args.command in ("plot", "render", "info"):
             from . import plotting
 

@@ -41,6 +41,13 @@ def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel) -> di
     }
 
 
+def total_energy(diagnostics: dict) -> np.ndarray:
+    """Kinetic + affine kinetic + potential (+ elastic) energy from a run's diagnostics, (T,)."""
+    d = diagnostics
+    kinetic = d["kinetic_energy"] + d["affine_kinetic_energy"]
+    return kinetic + d["potential_energy"] + d.get("elastic_energy", 0.0)
+
+
 def momentum_scales(particles: Particles) -> dict[str, float]:
     """Scales to normalise momentum drifts by, for fields whose total P or L is zero:
     "P" = sum_p m_p |v_p| and "L" = sum_p m_p |x_p - x_cm| |v_p| (host floats)."""

@@ -6,6 +6,7 @@ Everything here happens before any compute, so bad input fails fast with a `Conf
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -36,6 +37,11 @@ class Experiment:
     particles: Particles
     params: Params
     dt: float
+
+    @property
+    def resolved_config(self) -> Config:
+        """The config with ``time.dt`` replaced by the dt actually used (for output files)."""
+        return dataclasses.replace(self.config, time=dataclasses.replace(self.config.time, dt=self.dt))
 
     def run(self, steps: int | None = None) -> Run:
         steps = self.config.time.steps if steps is None else steps

@@ -115,8 +115,11 @@ def _frame(state: State):
     return {"x": p.x, "v": p.v, "C": p.C}
 
 
-@partial(jax.jit, static_argnames=("scheme", "physics", "boundary", "grid", "steps", "save_every"))
-def _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_every):
+STATIC = ("scheme", "physics", "boundary", "grid", "steps", "save_every")
+
+
+def simulate_core(state, params, dt, scheme, physics, boundary, grid, steps, save_every):
+    """The traceable body of `simulate`: (final state, observations (T, ...), frames (F, ...))."""
     step = make_step(scheme, physics, boundary, grid)
     look = partial(observe, params=params, dt=dt, grid=grid, scheme=scheme, physics=physics)
     first = look(state)
@@ -126,6 +129,23 @@ def _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_ev
                                state, steps, save_every)
     prepend = lambda a0, a: jnp.concatenate([a0[None], a])  # noqa: E731
     return last, jax.tree.map(prepend, first, obs), jax.tree.map(prepend, _frame(state), frames)
+
+
+_simulate = jax.jit(simulate_core, static_argnames=STATIC)
+
+
+def assemble_run(last: State, obs: dict, frames: dict, dt: float, steps: int, save_every: int,
+                 check_finite: bool = True) -> Run:
+    """Host-side `Run` from the outputs of `simulate_core` (one run, no batch axis)."""
+    dt = float(dt)
+    diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
+    diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
+    bad = first_non_finite(diagnostics) if check_finite else None
+    if bad is not None:
+        raise NonFiniteError(f"step {bad[0]} (t = {bad[0] * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
+    saved = frame_steps(steps, save_every)
+    frames = {"step": saved, "time": saved * dt, **{k: np.asarray(v) for k, v in frames.items()}}
+    return Run(last.particles, diagnostics, frames)
 
 
 def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
@@ -144,15 +164,7 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     save_every = save_every or max(steps, 1)
     state = initial_state(particles, scheme, grid)
     last, obs, frames = _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_every)
-    dt = float(dt)
-    diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
-    diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
-    bad = first_non_finite(diagnostics) if check_finite else None
-    if bad is not None:
-        raise NonFiniteError(f"step {bad[0]} (t = {bad[0] * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
-    saved = frame_steps(steps, save_every)
-    frames = {"step": saved, "time": saved * dt, **{k: np.asarray(v) for k, v in frames.items()}}
-    return Run(last.particles, diagnostics, frames)
+    return assemble_run(last, obs, frames, dt, steps, save_every, check_finite)
 
 
 def simulate_round_trips(scheme: TransferScheme, grid: Grid, particles: Particles, steps: int,

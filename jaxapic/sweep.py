@@ -1,0 +1,190 @@
+"""Parameter sweeps: the cartesian product of ``--over KEY=V1,V2,...`` values, run in batches.
+
+Every combination is validated into an `Experiment` first (bad values fail before any compute).
+Runs whose static configuration and array shapes agree (same scheme, kernel, grid, model, walls,
+step count and particle count) form one batch: their initial states, traced parameters and dt
+are stacked and run as one ``jit(vmap(simulate_core))``. So a sweep over dt, material constants,
+gravity, the FLIP ratio, scene velocities or the jitter seed is a single compiled batch, and a
+sweep over scheme names, kernels or grid shapes loops over compiled variants, each batched inside.
+With several devices the batch axis is sharded over all of them (``jax.sharding``), padded to a
+multiple of the device count.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import __version__
+from .config import load_config, parse_override, to_toml
+from .diagnostics import momentum_scales, total_energy
+from .experiment import Experiment, build
+from .io import atomic_write, write_run
+from .options import ConfigError
+from .simulate import STATIC, assemble_run, simulate_core
+from .step import initial_state
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``V1,V2,...`` at the commas outside brackets (so vectors like [0,-9.8] stay whole)."""
+    parts, depth, current = [], 0, ""
+    for ch in text:
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += ch
+    parts.append(current)
+    return [p.strip() for p in parts]
+
+
+def parse_over(item: str) -> tuple[str, list[str]]:
+    """``KEY=V1,V2,...`` -> (KEY, [V1, V2, ...]) with the values as TOML text."""
+    if "=" not in item:
+        raise ConfigError(f"--over {item!r}: expected KEY=V1,V2,..., e.g. --over scheme.flip_ratio=0,0.5,1")
+    key, text = (s.strip() for s in item.split("=", 1))
+    values = split_values(text)
+    if not key or not all(values):
+        raise ConfigError(f"--over {item!r}: every value must be non-empty")
+    parse_override(f"{key}={values[0]}")  # the key must be dotted names
+    return key, values
+
+
+def plan(config_path, overrides: list[str], overs: list[str]):
+    """Every combination as ({key: value text}, Experiment), validated before anything runs."""
+    axes = [parse_over(item) for item in overs]
+    if not axes:
+        raise ConfigError("jaxapic sweep needs at least one --over KEY=V1,V2,...")
+    keys = [k for k, _ in axes]
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"--over: a key is swept twice ({', '.join(keys)})")
+    runs = []
+    for combo in itertools.product(*(values for _, values in axes)):
+        assignment = dict(zip(keys, combo, strict=True))
+        extra = [f"{k}={v}" for k, v in assignment.items()]
+        try:
+            runs.append((assignment, build(load_config(config_path, list(overrides) + extra))))
+        except ConfigError as err:
+            raise ConfigError(f"sweep point {', '.join(extra)}: {err}") from None
+    return runs
+
+
+def _signature(exp: Experiment):
+    leaves = jax.tree.leaves((exp.particles, exp.params))
+    return (exp.scheme, exp.physics, exp.boundary, exp.grid, exp.config.time.steps,
+            exp.config.time.save_every, tuple((a.shape, a.dtype) for a in map(jnp.asarray, leaves)))
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
+
+
+def run_batch(exps: list[Experiment]):
+    """Run experiments of one signature as one vmapped, jit-compiled (and sharded) batch."""
+    first = exps[0]
+    steps, save_every = first.config.time.steps, first.config.time.save_every
+    states = _stack([initial_state(e.particles, e.scheme, e.grid) for e in exps])
+    params = _stack([e.params for e in exps])
+    dts = jnp.asarray([e.dt for e in exps], first.particles.x.dtype)
+    devices = jax.devices()
+    n = len(exps)
+    if len(devices) > 1:  # pad to a multiple of the device count, shard the batch axis
+        pad = -n % len(devices)
+        repeat = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
+        states, params, dts = jax.tree.map(repeat, (states, params, dts))
+        sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        states, params, dts = jax.device_put((states, params, dts), sharding)
+    static = dict(zip(STATIC, (first.scheme, first.physics, first.boundary, first.grid, steps, save_every),
+                      strict=True))
+    batched = jax.jit(jax.vmap(partial(simulate_core, **static)))
+    last, obs, frames = jax.block_until_ready(batched(states, params, dts))
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    return [assemble_run(take(last, i), take(obs, i), take(frames, i), exps[i].dt, steps, save_every)
+            for i in range(n)]
+
+
+def summarize(assignment: dict, exp: Experiment, run, seconds: float, batch: int) -> dict:
+    d = run.diagnostics
+    energy = total_energy(d)
+    scales = momentum_scales(exp.particles)
+    L = d["angular_momentum"].reshape(len(energy), -1)
+    P = d["linear_momentum"]
+    return {
+        **assignment,
+        "final/initial energy": energy[-1] / energy[0] if energy[0] != 0 else float("nan"),
+        "angular momentum drift": np.linalg.norm(L[-1] - L[0]) / max(scales["L"], 1e-300),
+        "max momentum drift": np.max(np.linalg.norm(P - P[0], axis=-1)) / max(scales["P"], 1e-300),
+        "max cfl": float(np.max(d["cfl"])),
+        "out of domain": int(np.sum(d["out_of_domain"])),
+        "wall s (batch)": seconds,
+        "batch size": batch,
+    }
+
+
+def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log: Callable = print):
+    """Plan, run in batches, write DIR/run_XXXX.h5, DIR/summary.csv and DIR/summary.png."""
+    runs = plan(config_path, overrides, overs)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file; give a folder for the sweep's runs")
+    groups: dict = {}
+    for index, (_, exp) in enumerate(runs):
+        groups.setdefault(_signature(exp), []).append(index)
+    log(f"jaxapic sweep: {len(runs)} runs in {len(groups)} compiled batch(es) on "
+        f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
+    rows, curves = [None] * len(runs), [None] * len(runs)
+    for indices in groups.values():
+        start = time.perf_counter()
+        results = run_batch([runs[i][1] for i in indices])
+        seconds = time.perf_counter() - start
+        for i, run in zip(indices, results, strict=True):
+            assignment, exp = runs[i]
+            write_run(out / f"run_{i:04d}.h5", run.diagnostics, run.frames, to_toml(exp.resolved_config),
+                      __version__)
+            rows[i] = {"run": f"run_{i:04d}", **summarize(assignment, exp, run, seconds, len(indices))}
+            curves[i] = run.diagnostics
+        name = runs[indices[0]][1].scheme.name
+        log(f"  batch of {len(indices)} ({name}): {seconds:.2f} s, compile included")
+    with atomic_write(out / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    _plot_summary(rows, curves, out / "summary.png")
+    log(f"wrote {len(runs)} runs to {out}/run_*.h5, {out / 'summary.csv'} and {out / 'summary.png'}")
+    return rows
+
+
+def _plot_summary(rows, curves, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(11, 4))
+    swept = [k for k in rows[0] if "." in k]
+    for row, d in zip(rows, curves, strict=True):
+        label = ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in swept)
+        E = total_energy(d)
+        ax_E.plot(d["time"], E / E[0] if E[0] != 0 else E, label=label)
+        L = d["angular_momentum"]
+        ax_L.plot(d["time"], L if L.ndim == 1 else np.linalg.norm(L, axis=-1), label=label)
+    ax_E.set_title("total energy E / E(0)")
+    ax_L.set_title("angular momentum about the origin (3D: |L|)")
+    for ax in (ax_E, ax_L):
+        ax.set_xlabel("time")
+        ax.grid(alpha=0.3)
+    ax_E.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
