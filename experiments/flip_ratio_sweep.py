@@ -1,0 +1,96 @@
+"""Energy against noise as the PIC/FLIP ratio goes from 0 to 1, on the colliding elastic disks.
+
+One ``jaxapic sweep`` batch (one compile, vmapped over the ratio) of `--ratios` values of
+``scheme.flip_ratio`` for ``pic_flip``. For each run: the final/initial total energy, and the
+velocity noise at the end, the mass-weighted RMS of the part of the particle velocities the grid
+cannot represent,
+
+    noise = sqrt( sum_p m_p |v_p - P(v)_p|^2 / sum_p m_p ) / v0,    P = G2P . P2G (PIC, quadratic)
+
+relative to the initial speed v0. PIC (a = 0) is smooth and dissipative; FLIP (a = 1) keeps energy
+and accumulates this sub-grid noise. Writes flip_ratio.png, flip_ratio.csv and the sweep's files.
+
+    python experiments/flip_ratio_sweep.py --out results/flip_ratio [--ratios 17]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+from pathlib import Path  # noqa: E402
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic import make_particles, make_scheme  # noqa: E402
+from jaxapic.config import load_config  # noqa: E402
+from jaxapic.io import atomic_write, read_run  # noqa: E402
+from jaxapic.sweep import run_sweep  # noqa: E402
+
+CONFIG = "configs/colliding_disks.toml"
+SETTINGS = ["scheme.name=pic_flip", "time.save_every=1500"]
+
+
+def noise(path: Path, grid) -> float:
+    """RMS of the final velocities minus their PIC projection, relative to the initial speed."""
+    run = read_run(path)
+    f = run["frames"]
+    x, v = jnp.asarray(f["x"][-1]), jnp.asarray(f["v"][-1])
+    m = jnp.ones(x.shape[0])  # every particle of the scene has the same mass
+    pic = make_scheme("pic", "quadratic")
+    p = make_particles(x, v, mass=m, volume=m)
+    g = pic.p2g(p, grid)
+    smooth = pic.g2p(p, g, g, grid).v
+    v0 = float(np.max(np.linalg.norm(f["v"][0], axis=-1)))
+    return float(jnp.sqrt(jnp.mean(jnp.sum((v - smooth) ** 2, axis=-1)))) / v0
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/flip_ratio")
+    parser.add_argument("--ratios", type=int, default=17, help="number of ratios in [0, 1] (>= 16)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    ratios = np.linspace(0.0, 1.0, args.ratios)
+    over = "scheme.flip_ratio=" + ",".join(f"{a:.6g}" for a in ratios)
+    rows = run_sweep(CONFIG, SETTINGS, [over], out)
+    grid = load_config(CONFIG, SETTINGS).make_grid()
+    table = []
+    for row in rows:
+        table.append({"flip_ratio": float(row["scheme.flip_ratio"]),
+                      "final/initial energy": row["final/initial energy"],
+                      "velocity noise": noise(out / f"{row['run']}.h5", grid)})
+    with atomic_write(out / "flip_ratio.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    a = [r["flip_ratio"] for r in table]
+    ax.plot(a, [r["final/initial energy"] for r in table], "o-", label="E_T / E_0")
+    ax.set_xlabel("FLIP ratio a (0 = PIC, 1 = FLIP)")
+    ax.set_ylabel("final / initial energy")
+    ax2 = ax.twinx()
+    ax2.plot(a, [r["velocity noise"] for r in table], "s--", color="C1", label="noise")
+    ax2.set_ylabel("velocity noise (RMS of v - PIC(v), / v0)", color="C1")
+    ax.set_title("colliding disks, pic_flip: energy vs noise")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_write(out / "flip_ratio.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    for r in table:
+        print(f"a = {r['flip_ratio']:.4f}  E_T/E_0 = {r['final/initial energy']:.4f}  "
+              f"noise = {r['velocity noise']:.3e}")
+    print(f"wrote {out / 'flip_ratio.png'} and {out / 'flip_ratio.csv'}")
+
+
+if __name__ == "__main__":
+    main()
