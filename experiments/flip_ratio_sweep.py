@@ -81,6 +81,7 @@ def main(argv=None):
     ax2 = ax.twinx()
     ax2.plot(a, [r["velocity noise"] for r in table], "s--", color="C1", label="noise")
     ax2.set_ylabel("velocity noise (RMS of v - PIC(v), / v0)", color="C1")
+    ax2.set_yscale("log")
     ax.set_title("colliding disks, pic_flip: energy vs noise")
     ax.grid(alpha=0.3)
     fig.tight_layout()
