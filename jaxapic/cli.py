@@ -1,6 +1,7 @@
 """The ``jaxapic`` command (also ``python -m jaxapic``).
 
-    jaxapic run CONFIG.toml [--set KEY=VALUE ...] [--init INIT.h5] [--out OUT.h5]
+    jaxapic run CONFIG.toml [--set KEY=VALUE ...] [--init INIT.h5] [--out OUT.h5] [--quiet]
+    jaxapic run --resume OUT.h5
     jaxapic sweep CONFIG.toml --over KEY=V1,V2,... [--over ...] [--set KEY=VALUE ...] --out DIR
     jaxapic plot OUT.h5 [OUT2.h5 ...] --out FIG.png
     jaxapic render OUT.h5 --out ANIM.gif     (or .mp4 when an ffmpeg encoder is present)
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -25,32 +27,79 @@ from .options import ConfigError
 from .simulate import NonFiniteError
 
 
-def execute_run(config_path, overrides=(), init=None, out=None, log=print) -> Path:
-    """Validate, build the scene, run and write the output file; returns its path."""
+def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, progress=False,
+                resume=None) -> Path:
+    """Validate, build the scene, run and write the output file as the run goes; returns its path.
+
+    The output is checkpointed at every frame (complete = False until the end); with `resume` (an
+    output file of a run that was cut short) the run continues from its last checkpoint and ends
+    bit for bit as the uninterrupted run would have. A NaN stops the run and removes the file.
+    """
     import jax
 
     jax.config.update("jax_enable_x64", True)  # diagnostics are float64 whatever the precision
 
     from . import __version__
-    from .config import load_config, to_toml
+    from .config import load_config, parse_config, to_toml
     from .experiment import build
-    from .io import write_run
+    from .io import RunWriter, read_run, restore_state, state_arrays, write_xdmf
+    from .simulate import run_segments
 
-    config = load_config(config_path, list(overrides), init)
-    if out is None:
-        out = Path("results") / f"{Path(config_path).stem if config_path else 'run'}.h5"
-    out = Path(out)
-    if out.is_dir():
-        raise ConfigError(f"--out {str(out)!r} is a directory; give a file name such as run.h5")
-    exp = build(config)
+    if resume is not None:
+        given = [name for name, v in (("CONFIG", config_path), ("--set", overrides), ("--init", init),
+                                      ("--out", out)) if v]
+        if given:
+            raise ConfigError(f"--resume continues the run stored in {resume}, with its own config; "
+                              f"drop {', '.join(given)}")
+        writer, arrays = RunWriter.reopen(resume)
+        try:
+            exp = build(parse_config(tomllib.loads(writer.file.attrs["config"])))
+            state = restore_state(exp.initial_state(), arrays)
+        except BaseException:
+            writer.close()
+            raise
+        start, path = int(arrays["step"]), Path(resume)
+    else:
+        if config_path is None:
+            raise ConfigError("jaxapic run needs a CONFIG.toml (or --resume OUT.h5)")
+        config = load_config(config_path, list(overrides), init)
+        path = Path(out) if out is not None else Path("results") / f"{Path(config_path).stem}.h5"
+        if path.is_dir():
+            raise ConfigError(f"--out {str(path)!r} is a directory; give a file name such as run.h5")
+        exp = build(config)
+        state, start = exp.initial_state(), 0
+        writer = RunWriter.create(path, to_toml(exp.resolved_config), __version__)
+    t = exp.config.time
     log(f"jaxapic run: {exp.scheme.name} ({exp.scheme.kernel.name}), {exp.physics.model}, "
         f"{exp.grid.ndim}D grid {list(exp.grid.shape)}, {exp.particles.num} particles, "
-        f"{config.time.steps} steps of dt = {exp.dt:.4g}, {config.precision}")
-    start = time.perf_counter()
-    run = exp.run()
-    elapsed = time.perf_counter() - start
-    path = write_run(out, run.diagnostics, run.frames, to_toml(exp.resolved_config), __version__)
-    log(summary(run.diagnostics, elapsed))
+        f"{t.steps} steps of dt = {exp.dt:.4g}, {exp.config.precision}"
+        + (f"; resuming {path} at step {start}" if resume is not None else ""))
+
+    def write_segment(state, obs, first_step):
+        rows = {"time": (first_step + np.arange(len(obs["mass"]))) * exp.dt,
+                "step": first_step + np.arange(len(obs["mass"]))}
+        p = state.particles
+        writer.append({**rows, **obs}, {"step": [int(state.step)], "time": [int(state.step) * exp.dt],
+                                        "x": np.asarray(p.x)[None], "v": np.asarray(p.v)[None],
+                                        "C": np.asarray(p.C)[None]})
+        writer.checkpoint(state_arrays(state))
+
+    begin = time.perf_counter()
+    try:
+        run_segments(exp.scheme, exp.physics, exp.boundary, exp.grid, state, exp.params, exp.dt, t.steps,
+                     t.save_every, start=start, progress=progress, on_segment=write_segment)
+    except NonFiniteError:
+        writer.close()
+        path.unlink(missing_ok=True)
+        raise
+    except BaseException:  # killed or interrupted: the file stays, incomplete and resumable
+        writer.close()
+        log(f"stopped; continue with: jaxapic run --resume {path}")
+        raise
+    elapsed = time.perf_counter() - begin
+    writer.finish()
+    write_xdmf(path)
+    log(summary(read_run(path)["diagnostics"], elapsed))
     log(f"wrote {path} and {path.with_suffix('.xdmf')}")
     return path
 
@@ -75,17 +124,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxapic", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one experiment from a TOML config")
-    run.add_argument("config", help="TOML config file (configs/*.toml)")
+    run.add_argument("config", nargs="?", help="TOML config file (configs/*.toml)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key, e.g. --set scheme.name=pic (repeatable)")
     run.add_argument("--init", metavar="INIT.h5", help="initial-state file (sets scene.kind = file)")
     run.add_argument("--out", metavar="OUT.h5", help="output file (default results/<config>.h5)")
+    run.add_argument("--resume", metavar="OUT.h5", help="continue a run that was cut short from its last "
+                     "checkpoint (no CONFIG, --set, --init or --out)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep = sub.add_parser("sweep", help="run the cartesian product of swept values, batched")
     sweep.add_argument("config", help="TOML config file")
     sweep.add_argument("--over", action="append", default=[], metavar="KEY=V1,V2,...",
                        help="a key and its values (repeatable; the runs are the cartesian product)")
     sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sweep.add_argument("--out", required=True, metavar="DIR", help="folder for run_*.h5 and summary.*")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     plot = sub.add_parser("plot", help="energy and momentum of one or more runs over time")
     plot.add_argument("runs", nargs="+", metavar="OUT.h5")
     plot.add_argument("--out", required=True, metavar="FIG.png")
@@ -103,14 +156,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":
-            execute_run(args.config, args.set, args.init, args.out)
+            execute_run(args.config, args.set, args.init, args.out, progress=not args.quiet,
+                        resume=args.resume)
         elif args.command == "sweep":
             import jax
 
             jax.config.update("jax_enable_x64", True)
             from .sweep import run_sweep
 
-            run_sweep(args.config, args.set, args.over, args.out)
+            run_sweep(args.config, args.set, args.over, args.out, progress=not args.quiet)
         elif args.command in ("plot", "render", "info"):
             from . import plotting
 
@@ -134,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     except NonFiniteError as err:
         print(f"jaxapic: run failed: {err}; no output written", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("jaxapic: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

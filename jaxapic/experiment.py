@@ -22,7 +22,7 @@ from .physics.stability import resolve_dt
 from .scenes import build_scene, check_initial_state
 from .schemes import SchemeParams, TransferScheme, make_scheme
 from .simulate import Run, simulate
-from .step import Params, Physics
+from .step import Params, Physics, State, initial_state
 
 
 @dataclass(frozen=True)
@@ -43,10 +43,13 @@ class Experiment:
         """The config with ``time.dt`` replaced by the dt actually used (for output files)."""
         return dataclasses.replace(self.config, time=dataclasses.replace(self.config.time, dt=self.dt))
 
-    def run(self, steps: int | None = None) -> Run:
+    def initial_state(self) -> State:
+        return initial_state(self.particles, self.scheme, self.grid)
+
+    def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps
         return simulate(self.scheme, self.physics, self.boundary, self.grid, self.particles, self.params,
-                        self.dt, steps, self.config.time.save_every)
+                        self.dt, steps, self.config.time.save_every, progress=progress)
 
 
 def make_params(config: Config, dtype) -> Params:

@@ -110,10 +110,14 @@ def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:
 
 def describe_run(path: str | Path) -> str:
     """The resolved config, the datasets' shapes and the final diagnostics of an output file."""
-    run = read_run(path)
-    lines = [f"# {path} (jaxapic {run['attrs'].get('jaxapic_version', '?')})", "",
-             run["attrs"].get("config", "").rstrip(), "", "# datasets"]
-    for group in ("diagnostics", "frames"):
+    run = read_run(path, allow_incomplete=True)
+    attrs = run["attrs"]
+    status = ("complete" if attrs.get("complete", False) else
+              f"INCOMPLETE: cut short, checkpointed at step {attrs.get('checkpoint_step', '?')}; "
+              f"continue with jaxapic run --resume {path}")
+    lines = [f"# {path} (jaxapic {attrs.get('jaxapic_version', '?')}): {status}", "",
+             attrs.get("config", "").rstrip(), "", "# datasets"]
+    for group in ("diagnostics", "frames", "state"):
         for name, value in run[group].items():
             lines.append(f"/{group}/{name}  {value.dtype} {value.shape}")
     lines += ["", "# final diagnostics (initial -> final)"]

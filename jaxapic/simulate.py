@@ -1,7 +1,9 @@
-"""Time loops: whole runs compiled as nested ``lax.scan``s, recording diagnostics every step and
-particle frames every ``save_every`` steps (and at the last step).
+"""The time loop: runs compiled as one ``lax.scan`` per frame interval, recording diagnostics every
+step and particle frames every ``save_every`` steps (and at the last step).
 
-`record` is generic over the step; `simulate` drives it with ``step.make_step``, and
+`advance_core` is the loop body shared by single runs and vmapped sweeps; `run_segments` drives it
+frame by frame from the host, which is where progress is shown, checkpoints are written
+(``jaxapic run --out``) and a NaN stops the run early. `simulate` collects a whole run in memory, and
 `simulate_round_trips` is the Delta t = 0 special case (no material, no walls), the pure-transfer
 experiment of Jiang et al. 2015, Sec. 7.
 """
@@ -47,11 +49,13 @@ class Run(NamedTuple):
         particles: the final state.
         diagnostics: name -> (T, ...) array, T = steps + 1 (the initial state first).
         frames: name -> (F, ...) array: step, time, x, v, C.
+        state: the final `State` (particles, step, time, ...).
     """
 
     particles: Particles
     diagnostics: dict
     frames: dict
+    state: State | None = None
 
 
 def frame_steps(steps: int, save_every: int) -> np.ndarray:
@@ -62,34 +66,11 @@ def frame_steps(steps: int, save_every: int) -> np.ndarray:
     return np.asarray(saved)
 
 
-def record(step: Callable, observe: Callable, frame: Callable, state, steps: int, save_every: int):
-    """Run `steps` steps in one compiled loop.
-
-    step(state) -> (state, aux); observe(state, aux) -> pytree recorded after every step;
-    frame(state) -> pytree recorded after each chunk of `save_every` steps and after the last.
-    Returns (state, observations with leading axis `steps`, frames with one entry per chunk).
-    Needs steps >= 1.
-    """
-
-    def one(state, _):
-        state, aux = step(state)
-        return state, observe(state, aux)
-
-    def chunk(length, state, _):
-        state, obs = jax.lax.scan(one, state, None, length)
-        return state, (obs, frame(state))
-
-    full, tail = divmod(steps, save_every)
-    parts = []
-    if full:
-        state, (obs, frames) = jax.lax.scan(partial(chunk, save_every), state, None, full)
-        obs = jax.tree.map(lambda a: a.reshape(full * save_every, *a.shape[2:]), obs)
-        parts.append((obs, frames))
-    if tail:
-        state, (obs, frames) = chunk(tail, state, None)
-        parts.append((obs, jax.tree.map(lambda a: a[None], frames)))
-    obs, frames = (jax.tree.map(lambda *a: jnp.concatenate(a), *xs) for xs in zip(*parts, strict=True))
-    return state, obs, frames
+def segment_lengths(start: int, steps: int, save_every: int) -> list[int]:
+    """Lengths of the compiled segments from step `start` (a frame step) to `steps`: one segment per
+    frame interval, so a run can be checkpointed, reported and stopped at every frame."""
+    saved = frame_steps(steps, save_every)
+    return np.diff(saved[saved >= start]).tolist()
 
 
 def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme, physics: Physics):
@@ -110,61 +91,141 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
     return diag
 
 
-def _frame(state: State):
-    p = state.particles
-    return {"x": p.x, "v": p.v, "C": p.C}
+def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int):
+    """`length` steps from `state` in one ``lax.scan``: (state, observations, each (length, ...)).
 
-
-STATIC = ("scheme", "physics", "boundary", "grid", "steps", "save_every")
-
-
-def simulate_core(state, params, dt, scheme, physics, boundary, grid, steps, save_every):
-    """The traceable body of `simulate`: (final state, observations (T, ...), frames (F, ...))."""
+    This is the library's time loop; runs and sweeps call it once per frame interval.
+    """
     step = make_step(scheme, physics, boundary, grid)
     look = partial(observe, params=params, dt=dt, grid=grid, scheme=scheme, physics=physics)
-    first = look(state)
-    if steps == 0:
-        return state, *(jax.tree.map(lambda a: a[None], t) for t in (first, _frame(state)))
-    last, obs, frames = record(lambda s: (step(s, params, dt), None), lambda s, _: look(s), _frame,
-                               state, steps, save_every)
-    prepend = lambda a0, a: jnp.concatenate([a0[None], a])  # noqa: E731
-    return last, jax.tree.map(prepend, first, obs), jax.tree.map(prepend, _frame(state), frames)
+
+    def one(state, _):
+        state = step(state, params, dt)
+        return state, look(state)
+
+    return jax.lax.scan(one, state, None, length)
 
 
-_simulate = jax.jit(simulate_core, static_argnames=STATIC)
+STATIC = ("scheme", "physics", "boundary", "grid")
 
 
-def assemble_run(last: State, obs: dict, frames: dict, dt: float, steps: int, save_every: int,
-                 check_finite: bool = True) -> Run:
-    """Host-side `Run` from the outputs of `simulate_core` (one run, no batch axis)."""
-    dt = float(dt)
-    diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
-    diagnostics.update({k: np.asarray(v) for k, v in obs.items()})
-    bad = first_non_finite(diagnostics) if check_finite else None
+@partial(jax.jit, static_argnames=STATIC + ("length", "batched"))
+def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched):
+    core = partial(advance_core, scheme=scheme, physics=physics, boundary=boundary, grid=grid, length=length)
+    return jax.vmap(core)(state, params, dt) if batched else core(state, params, dt)
+
+
+@partial(jax.jit, static_argnames=("scheme", "physics", "grid", "batched"))
+def _observe(state, params, dt, scheme, physics, grid, batched):
+    look = partial(observe, grid=grid, scheme=scheme, physics=physics)
+    return jax.vmap(look)(state, params, dt) if batched else look(state, params, dt)
+
+
+def _frame(state: State) -> dict:
+    p = state.particles
+    return {"x": np.asarray(p.x), "v": np.asarray(p.v), "C": np.asarray(p.C)}
+
+
+def _check_finite(obs: dict, first_step: int, dt: float) -> None:
+    bad = first_non_finite(obs)
     if bad is not None:
-        raise NonFiniteError(f"step {bad[0]} (t = {bad[0] * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
-    saved = frame_steps(steps, save_every)
-    frames = {"step": saved, "time": saved * dt, **{k: np.asarray(v) for k, v in frames.items()}}
-    return Run(last.particles, diagnostics, frames)
+        step = first_step + bad[0]
+        raise NonFiniteError(f"step {step} (t = {step * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
+
+
+def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid, state: State,
+                 params: Params, dt, steps: int, save_every: int, *, start: int = 0,
+                 batched: bool = False, check_finite: bool = True, progress: bool = False,
+                 on_segment: Callable | None = None) -> State:
+    """Advance `state` (at step `start`, a frame step) to step `steps`, one frame interval per call of
+    the compiled loop, and return the final state.
+
+    After each segment ``on_segment(state, observations, first_step)`` gets the state at the frame
+    and the host copy of the segment's diagnostics (name -> (L, ...), or (B, L, ...) when
+    `batched`; first_step is the step of their first row). When `start` is 0 the diagnostics of
+    the initial state come first, as a segment of length 1 with first_step 0. With `check_finite`
+    (single runs) a NaN or inf stops the run at the end of its segment with a NonFiniteError
+    naming the step and quantity. `progress` shows a tqdm bar with steps/s.
+    """
+    from tqdm.auto import tqdm
+
+    on_segment = on_segment or (lambda *_: None)
+    if start == 0:
+        first = jax.tree.map(np.asarray, _observe(state, params, dt, scheme, physics, grid, batched))
+        first = jax.tree.map(lambda a: a[:, None] if batched else a[None], first)
+        if check_finite:
+            _check_finite(first, 0, float(dt))
+        on_segment(state, first, 0)
+    bar = tqdm(total=steps, initial=start, unit="step", disable=not progress, leave=False,
+               desc=f"{scheme.name}", dynamic_ncols=True)
+    with bar:
+        step = start
+        for length in segment_lengths(start, steps, save_every):
+            state, obs = _advance(state, params, dt, scheme, physics, boundary, grid, length, batched)
+            obs = jax.tree.map(np.asarray, obs)
+            if check_finite:
+                _check_finite(obs, step + 1, float(dt))
+            on_segment(state, obs, step + 1)
+            step += length
+            bar.update(length)
+    return state
+
+
+class RunCollector:
+    """An ``on_segment`` callback that accumulates one run in memory."""
+
+    def __init__(self):
+        self.obs, self.frames = [], []
+
+    def __call__(self, state, obs, first_step):
+        self.add(obs, _frame(state))
+
+    def add(self, obs: dict, frame: dict):
+        self.obs.append(obs)
+        self.frames.append(frame)
+
+    def run(self, last: State, dt: float, steps: int, save_every: int) -> Run:
+        diagnostics = {"time": np.arange(steps + 1) * dt, "step": np.arange(steps + 1)}
+        diagnostics.update({k: np.concatenate([o[k] for o in self.obs]) for k in self.obs[0]})
+        saved = frame_steps(steps, save_every)
+        frames = {"step": saved, "time": saved * dt,
+                  **{k: np.stack([f[k] for f in self.frames]) for k in self.frames[0]}}
+        return Run(last.particles, diagnostics, frames, last)
+
+
+class BatchCollector:
+    """An ``on_segment`` callback for a batched run: `runs[i]` collects batch member i (members
+    past `n`, padding, are dropped)."""
+
+    def __init__(self, n: int):
+        self.runs = [RunCollector() for _ in range(n)]
+
+    def __call__(self, state, obs, first_step):
+        frame = _frame(state)
+        for i, run in enumerate(self.runs):
+            run.add({k: v[i] for k, v in obs.items()}, {k: v[i] for k, v in frame.items()})
 
 
 def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
              particles: Particles, params: Params, dt, steps: int, save_every: int | None = None,
-             check_finite: bool = True) -> Run:
-    """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)`` in one jit.
+             check_finite: bool = True, progress: bool = False) -> Run:
+    """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)``, compiled.
 
     `particles` should come from ``scheme.prepare``. `params` and `dt` are traced: new values reuse
-    the compiled loop. Diagnostics, each (steps + 1, ...): time, step, mass, linear_momentum,
-    angular_momentum, kinetic_energy, affine_kinetic_energy, grid_kinetic_energy (of the updated
-    grid each state came from; step 0: the P2G of the initial state), potential_energy
-    (-sum m g.x), elastic_energy (with a material), out_of_domain (particles clamped in that step)
-    and cfl (max |v| dt / dx). With `check_finite` a NaN or inf in any diagnostic (they cover x, v,
-    C, F and J) raises NonFiniteError naming the first step and quantity.
+    the compiled loop (one compile per distinct frame-interval length). Diagnostics, each
+    (steps + 1, ...): time, step, mass, linear_momentum, angular_momentum, kinetic_energy,
+    affine_kinetic_energy, grid_kinetic_energy (of the updated grid each state came from; step 0:
+    the P2G of the initial state), potential_energy (-sum m g.x), elastic_energy (with a
+    material), out_of_domain (particles clamped in that step) and cfl (max |v| dt / dx). Frames
+    (x, v, C) at `frame_steps(steps, save_every)`. With `check_finite` a NaN or inf in any
+    diagnostic (they cover x, v, C, F and J) raises NonFiniteError naming the first step and
+    quantity, at the end of the frame interval where it arose.
     """
     save_every = save_every or max(steps, 1)
-    state = initial_state(particles, scheme, grid)
-    last, obs, frames = _simulate(state, params, dt, scheme, physics, boundary, grid, steps, save_every)
-    return assemble_run(last, obs, frames, dt, steps, save_every, check_finite)
+    collect = RunCollector()
+    last = run_segments(scheme, physics, boundary, grid, initial_state(particles, scheme, grid), params, dt,
+                        steps, save_every, check_finite=check_finite, progress=progress, on_segment=collect)
+    return collect.run(last, float(dt), steps, save_every)
 
 
 def simulate_round_trips(scheme: TransferScheme, grid: Grid, particles: Particles, steps: int,

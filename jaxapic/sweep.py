@@ -3,11 +3,11 @@
 Every combination is validated into an `Experiment` first (bad values fail before any compute).
 Runs whose static configuration and array shapes agree (same scheme, kernel, grid, model, walls,
 step count and particle count) form one batch: their initial states, traced parameters and dt
-are stacked and run as one ``jit(vmap(simulate_core))``. So a sweep over dt, material constants,
-gravity, the FLIP ratio, scene velocities or the jitter seed is a single compiled batch, and a
-sweep over scheme names, kernels or grid shapes loops over compiled variants, each batched inside.
-With several devices the batch axis is sharded over all of them (``jax.sharding``), padded to a
-multiple of the device count.
+are stacked and run as one ``jit(vmap(advance_core))``, called once per frame interval. So a
+sweep over dt, material constants, gravity, the FLIP ratio, scene velocities or the jitter seed is
+a single compiled batch, and a sweep over scheme names, kernels or grid shapes loops over
+compiled variants, each batched inside. With several devices the batch axis is sharded over all
+of them (``jax.sharding``), padded to a multiple of the device count.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import csv
 import itertools
 import time
 from collections.abc import Callable
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -30,8 +29,7 @@ from .diagnostics import momentum_scales, total_energy
 from .experiment import Experiment, build
 from .io import atomic_write, write_run
 from .options import ConfigError
-from .simulate import STATIC, assemble_run, simulate_core
-from .step import initial_state
+from .simulate import BatchCollector, first_non_finite, run_segments
 
 
 def split_values(text: str) -> list[str]:
@@ -89,11 +87,15 @@ def _stack(trees):
     return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
 
 
-def run_batch(exps: list[Experiment]):
-    """Run experiments of one signature as one vmapped, jit-compiled (and sharded) batch."""
+def run_batch(exps: list[Experiment], progress: bool = False):
+    """Run experiments of one signature as one vmapped, jit-compiled (and sharded) batch.
+
+    Returns one `Run` per experiment; a run that went non-finite is returned as it is (NaNs and
+    all): `summarize` reports it and `run_sweep` writes no file for it.
+    """
     first = exps[0]
     steps, save_every = first.config.time.steps, first.config.time.save_every
-    states = _stack([initial_state(e.particles, e.scheme, e.grid) for e in exps])
+    states = _stack([e.initial_state() for e in exps])
     params = _stack([e.params for e in exps])
     dts = jnp.asarray([e.dt for e in exps], first.particles.x.dtype)
     devices = jax.devices()
@@ -104,17 +106,17 @@ def run_batch(exps: list[Experiment]):
         states, params, dts = jax.tree.map(repeat, (states, params, dts))
         sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         states, params, dts = jax.device_put((states, params, dts), sharding)
-    static = dict(zip(STATIC, (first.scheme, first.physics, first.boundary, first.grid, steps, save_every),
-                      strict=True))
-    batched = jax.jit(jax.vmap(partial(simulate_core, **static)))
-    last, obs, frames = jax.block_until_ready(batched(states, params, dts))
+    collect = BatchCollector(n)
+    last = run_segments(first.scheme, first.physics, first.boundary, first.grid, states, params, dts, steps,
+                        save_every, batched=True, check_finite=False, progress=progress, on_segment=collect)
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
-    return [assemble_run(take(last, i), take(obs, i), take(frames, i), exps[i].dt, steps, save_every)
-            for i in range(n)]
+    return [c.run(take(last, i), exps[i].dt, steps, save_every) for i, c in enumerate(collect.runs)]
 
 
 def summarize(assignment: dict, exp: Experiment, run, seconds: float, batch: int) -> dict:
+    """One row of summary.csv; ``non-finite`` names the first NaN / inf (step: quantity), if any."""
     d = run.diagnostics
+    bad = first_non_finite(d)
     energy = total_energy(d)
     scales = momentum_scales(exp.particles)
     L = d["angular_momentum"].reshape(len(energy), -1)
@@ -126,17 +128,28 @@ def summarize(assignment: dict, exp: Experiment, run, seconds: float, batch: int
         "max momentum drift": np.max(np.linalg.norm(P - P[0], axis=-1)) / max(scales["P"], 1e-300),
         "max cfl": float(np.max(d["cfl"])),
         "out of domain": int(np.sum(d["out_of_domain"])),
+        "non-finite": "" if bad is None else f"step {bad[0]}: {bad[1]}",
         "wall s (batch)": seconds,
         "batch size": batch,
     }
 
 
-def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log: Callable = print):
-    """Plan, run in batches, write DIR/run_XXXX.h5, DIR/summary.csv and DIR/summary.png."""
+def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log: Callable = print,
+              progress: bool = False):
+    """Plan, run in batches, write DIR/run_XXXX.h5, DIR/summary.csv and DIR/summary.png.
+
+    A run that goes non-finite gets no run file; its summary row names the step and quantity and
+    a warning is logged. Run files of an earlier sweep into the same folder are removed first.
+    """
     runs = plan(config_path, overrides, overs)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is a file; give a folder for the sweep's runs")
+    stale = [p for suffix in ("h5", "xdmf") for p in sorted(out.glob(f"run_[0-9][0-9][0-9][0-9].{suffix}"))]
+    if stale:
+        log(f"replacing the {len(stale)} run files of an earlier sweep in {out}")
+        for path in stale:
+            path.unlink()
     groups: dict = {}
     for index, (_, exp) in enumerate(runs):
         groups.setdefault(_signature(exp), []).append(index)
@@ -145,14 +158,18 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
     rows, curves = [None] * len(runs), [None] * len(runs)
     for indices in groups.values():
         start = time.perf_counter()
-        results = run_batch([runs[i][1] for i in indices])
+        results = run_batch([runs[i][1] for i in indices], progress)
         seconds = time.perf_counter() - start
         for i, run in zip(indices, results, strict=True):
             assignment, exp = runs[i]
-            write_run(out / f"run_{i:04d}.h5", run.diagnostics, run.frames, to_toml(exp.resolved_config),
-                      __version__)
             rows[i] = {"run": f"run_{i:04d}", **summarize(assignment, exp, run, seconds, len(indices))}
             curves[i] = run.diagnostics
+            if rows[i]["non-finite"]:
+                log(f"  warning: run_{i:04d} ({', '.join(f'{k}={v}' for k, v in assignment.items())}) went "
+                    f"non-finite at {rows[i]['non-finite']}; no run file written")
+                continue
+            write_run(out / f"run_{i:04d}.h5", run.diagnostics, run.frames, to_toml(exp.resolved_config),
+                      __version__, state=run.state)
         name = runs[indices[0]][1].scheme.name
         log(f"  batch of {len(indices)} ({name}): {seconds:.2f} s, compile included")
     with atomic_write(out / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
@@ -160,7 +177,8 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
         writer.writeheader()
         writer.writerows(rows)
     _plot_summary(rows, curves, out / "summary.png")
-    log(f"wrote {len(runs)} runs to {out}/run_*.h5, {out / 'summary.csv'} and {out / 'summary.png'}")
+    written = sum(not row["non-finite"] for row in rows)
+    log(f"wrote {written} runs to {out}/run_*.h5, {out / 'summary.csv'} and {out / 'summary.png'}")
     return rows
 
 

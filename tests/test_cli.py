@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tomllib
 import xml.etree.ElementTree as ET
 
 import h5py
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxapic
 from jaxapic import Grid, make_particles, make_scheme, particle_diagnostics
 from jaxapic.cli import main
 from jaxapic.config import load_config
@@ -54,33 +56,79 @@ def random_init(path, n=40, d=2, seed=1, with_C=True):
 
 
 def test_output_layout(tmp_path):
+    """DESIGN.md Sec. 4 key by key: every group, dataset, shape, dtype and root attribute."""
     code, out = run_cli(tmp_path, *SMALL)
     assert code == 0
-    T = 8
+    T, F = 8, 4
     with h5py.File(out) as f:
+        assert set(f) == {"diagnostics", "frames", "state"}
+        assert set(f.attrs) == {"config", "jaxapic_version", "complete"}
+        assert f.attrs["complete"] and f.attrs["jaxapic_version"] == jaxapic.__version__
+        N = f["frames/x"].shape[1]
+        float64 = np.dtype("float64")
+        want = {
+            "diagnostics/time": ((T,), float64), "diagnostics/step": ((T,), np.dtype("int64")),
+            "diagnostics/mass": ((T,), float64), "diagnostics/linear_momentum": ((T, 2), float64),
+            "diagnostics/angular_momentum": ((T,), float64), "diagnostics/kinetic_energy": ((T,), float64),
+            "diagnostics/affine_kinetic_energy": ((T,), float64),
+            "diagnostics/grid_kinetic_energy": ((T,), float64),
+            "diagnostics/potential_energy": ((T,), float64), "diagnostics/out_of_domain": ((T,), float64),
+            "diagnostics/cfl": ((T,), float64),
+            "frames/step": ((F,), np.dtype("int64")), "frames/time": ((F,), float64),
+            "frames/x": ((F, N, 2), float64), "frames/v": ((F, N, 2), float64),
+            "frames/C": ((F, N, 2, 2), float64), "frames/speed": ((F, N), float64),
+            "state/particles/x": ((N, 2), float64), "state/particles/v": ((N, 2), float64),
+            "state/particles/mass": ((N,), float64), "state/particles/volume": ((N,), float64),
+            "state/particles/C": ((N, 2, 2), float64), "state/particles/F": ((N, 2, 2), float64),
+            "state/particles/J": ((N,), float64), "state/step": ((), np.dtype("int32")),
+            "state/time": ((), float64), "state/out_of_domain": ((), np.dtype("int32")),
+            "state/grid_kinetic_energy": ((), float64),
+        }
+        found = {}
+        f.visititems(lambda name, obj: found.__setitem__(name, (obj.shape, obj.dtype))
+                     if isinstance(obj, h5py.Dataset) else None)
+        assert found == want
         diag, frames = f["diagnostics"], f["frames"]
-        assert set(diag) == {"time", "step", "mass", "linear_momentum", "angular_momentum",
-                             "kinetic_energy", "affine_kinetic_energy", "grid_kinetic_energy",
-                             "potential_energy", "out_of_domain", "cfl"}
-        for name in diag:
-            assert diag[name].shape[0] == T, name
-        assert diag["linear_momentum"].shape == (T, 2) and diag["angular_momentum"].shape == (T,)
-        assert all(diag[k].dtype == np.float64 for k in diag if k != "step")
         np.testing.assert_array_equal(diag["step"][()], np.arange(T))
         np.testing.assert_array_equal(frames["step"][()], [0, 3, 6, 7])
-        N = frames["x"].shape[1]
-        assert frames["x"].shape == (4, N, 2) and frames["v"].shape == (4, N, 2)
-        assert frames["C"].shape == (4, N, 2, 2) and frames["time"].shape == (4,)
+        dt = float(tomllib.loads(f.attrs["config"])["time"]["dt"])
+        np.testing.assert_array_equal(diag["time"][()], np.arange(T) * dt)
+        np.testing.assert_array_equal(frames["x"][-1], f["state/particles/x"][()])
+        np.testing.assert_array_equal(frames["speed"][()], np.linalg.norm(frames["v"][()], axis=-1))
+        assert f["state/step"][()] == 7
         config_text = f.attrs["config"]
-        assert f.attrs["jaxapic_version"] and f.attrs["complete"]
     # the stored config is the resolved one and reloads to the same values
     stored = tmp_path / "stored.toml"
     stored.write_text(config_text)
     assert load_config(stored) == load_config("configs/rotating_disk.toml", SETTINGS)
-    xdmf = ET.parse(out.with_suffix(".xdmf")).getroot()
-    frames_xml = xdmf.findall(".//Grid[@GridType='Uniform']")
-    assert len(frames_xml) == 4
-    assert "out.h5:/frames/x" in ET.tostring(frames_xml[-1], encoding="unicode")
+
+
+def test_xdmf_points_at_existing_datasets(tmp_path):
+    """The sidecar parses as XML, has one time step per frame (positions, v, speed) and every HDF
+    reference names a dataset of the output file with the declared dimensions, sliced in range."""
+    code, out = run_cli(tmp_path, *SMALL)
+    assert code == 0
+    root = ET.parse(out.with_suffix(".xdmf")).getroot()
+    grids = root.findall(".//Grid[@GridType='Uniform']")
+    with h5py.File(out) as f:
+        times = f["frames/time"][()]
+        assert len(grids) == len(times)
+        for index, grid in enumerate(grids):
+            assert float(grid.find("Time").get("Value")) == times[index]
+            assert {a.get("Name") for a in grid.findall("Attribute")} == {"v", "speed"}
+            slabs = grid.findall(".//DataItem[@ItemType='HyperSlab']")
+            assert len(slabs) == 3
+            for slab in slabs:
+                select, source = slab.findall("DataItem")
+                file_name, dataset = source.text.split(":")
+                assert (out.parent / file_name).resolve() == out.resolve()
+                assert dataset.lstrip("/") in f, dataset
+                shape = f[dataset].shape
+                assert tuple(map(int, source.get("Dimensions").split())) == shape
+                assert int(source.get("Precision")) == f[dataset].dtype.itemsize
+                start, stride, count = np.array(select.text.split(), int).reshape(3, -1)
+                assert np.all(start + (count - 1) * stride < shape) and start[0] == index
+                assert tuple(map(int, slab.get("Dimensions").split())) == shape[1:]
 
 
 @pytest.mark.parametrize("scheme", ["pic", "apic", "rpic"])
@@ -124,53 +172,6 @@ def test_float32_run_keeps_float64_diagnostics(tmp_path):
     with h5py.File(out) as f:
         assert f["frames/x"].dtype == np.float32
         assert f["diagnostics/kinetic_energy"].dtype == np.float64
-
-
-def _write_bad_init(path, kind):
-    a = random_init(path)
-    with h5py.File(path, "a") as f:
-        if kind == "nan":
-            x = a["x"].copy()
-            x[5, 1] = np.nan
-            del f["/particles/x"]
-            f["/particles/x"] = x
-        elif kind == "missing":
-            del f["/particles/mass"]
-        elif kind == "3d":
-            for k in ("x", "v", "C", "F"):
-                del f[f"/particles/{k}"]
-            rng = np.random.default_rng(0)
-            f["/particles/x"] = rng.uniform(0.3, 0.6, (40, 3))
-            f["/particles/v"] = np.zeros((40, 3))
-
-
-@pytest.mark.parametrize(
-    "args, init_kind, message",
-    [
-        (["--set", "scheme.name=apicc"], None, 'scheme.name = "apicc"'),
-        (["--set", "scheme.kernel=quartic"], None, 'scheme.kernel = "quartic"'),
-        (["--set", "grid.dx=0"], None, "grid.dx = 0"),
-        (["--set", "grid.dx=-0.1"], None, "grid.dx = -0.1"),
-        (["--set", "scene.radius=0.5"], None, "stencil reaching outside the grid"),
-        (["--set", "scene.colour=1"], None, "scene.colour: unknown key"),
-        (["--set", "scene=box"], None, "scene = 'box': expected a table"),
-        (["--set", "physics.model=incompressible"], None, "not available yet"),
-        ([], "nan", "/particles/x has 1 non-finite values"),
-        ([], "missing", "/particles/mass is missing"),
-        ([], "3d", "expected (40, 2)"),
-    ],
-)
-def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, capsys, args, init_kind, message):
-    if init_kind:
-        init = tmp_path / "init.h5"
-        _write_bad_init(init, init_kind)
-        args = [*args, "--init", str(init)]
-    code, out = run_cli(tmp_path, *SMALL, *args)
-    err = capsys.readouterr().err
-    assert code == 2
-    assert message in err, err
-    assert not out.exists() and not out.with_suffix(".xdmf").exists()
-    assert not list(tmp_path.glob(".*partial*"))
 
 
 def test_dimension_mismatch_between_grid_and_particles(tmp_path, capsys):

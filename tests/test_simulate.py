@@ -1,6 +1,8 @@
-"""The compiled round-trip loop: frame bookkeeping, agreement with stepping by hand, no recompiles."""
+"""The time loop: frame bookkeeping, agreement with stepping by hand, no recompiles, early NaN stop."""
 
 from __future__ import annotations
+
+import re
 
 import equinox as eqx
 import jax
@@ -9,7 +11,11 @@ import numpy as np
 import pytest
 
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_diagnostics, sample_ball
-from jaxapic.simulate import frame_steps, record, simulate_round_trips
+from jaxapic import simulate as simulate_module
+from jaxapic.physics.boundary import Boundary
+from jaxapic.physics.materials import MaterialParams
+from jaxapic.simulate import NonFiniteError, frame_steps, segment_lengths, simulate, simulate_round_trips
+from jaxapic.step import Params, Physics
 
 GRID = Grid((16, 16), 1 / 16)
 
@@ -27,12 +33,11 @@ def test_frame_steps(steps, save_every, expected):
     assert frame_steps(steps, save_every).tolist() == expected
 
 
-def test_record_counts_steps_and_frames():
-    state, obs, frames = record(lambda s: (s + 1, None), lambda s, aux: s, lambda s: s,
-                                jnp.asarray(0), steps=7, save_every=3)
-    assert int(state) == 7
-    np.testing.assert_array_equal(obs, np.arange(1, 8))
-    np.testing.assert_array_equal(frames, [3, 6, 7])
+@pytest.mark.parametrize("start, steps, save_every, expected", [
+    (0, 7, 3, [3, 3, 1]), (3, 7, 3, [3, 1]), (6, 7, 3, [1]), (7, 7, 3, []), (0, 0, 4, []), (0, 6, 3, [3, 3]),
+])
+def test_segment_lengths(start, steps, save_every, expected):
+    assert segment_lengths(start, steps, save_every) == expected
 
 
 @pytest.mark.parametrize("name", ["pic", "apic"])
@@ -69,9 +74,30 @@ def test_new_flip_ratio_does_not_recompile():
     trip = jax.jit(trip)
     for ratio in (0.0, 0.5, 0.97):
         trip(p, SchemeParams(flip_ratio=jnp.asarray(ratio)))
-    from jaxapic.simulate import _simulate as _round_trips
-
-    before = _round_trips._cache_size()
-    runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a))) for a in (0.1, 0.9)]
-    assert _round_trips._cache_size() == before + 1  # one compile serves both ratios
+    traces = []
+    real_make_step = simulate_module.make_step
+    counting = lambda *a: (traces.append(1), real_make_step(*a))[1]  # noqa: E731
+    try:
+        simulate_module.make_step = counting
+        runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a)))
+                for a in (0.1, 0.9, 0.3)]
+    finally:
+        simulate_module.make_step = real_make_step
+    assert len(traces) <= 1  # one compile serves every ratio (none if an earlier test compiled it)
     assert not np.allclose(runs[0].particles.v, runs[1].particles.v)
+
+
+def test_nan_stops_the_run_at_the_end_of_its_frame_interval(monkeypatch):
+    """An elastic disk with a dt far above the CFL limit blows up; the run stops at the end of the
+    frame interval where the first NaN / inf appeared instead of finishing its 5000 steps."""
+    scheme = make_scheme("apic", "quadratic")
+    p = disk(scheme)
+    params = Params(gravity=jnp.zeros(2), material=MaterialParams(jnp.asarray(1e4), jnp.asarray(0.3)))
+    lengths = []
+    real_advance = simulate_module._advance
+    monkeypatch.setattr(simulate_module, "_advance", lambda *a: (lengths.append(a[7]), real_advance(*a))[1])
+    with pytest.raises(NonFiniteError, match=r"step (\d+) .*not finite") as err:
+        simulate(scheme, Physics("elastic"), Boundary("none"), GRID, p, params, 0.05, 5000, save_every=4)
+    failed_at = int(re.search(r"step (\d+)", str(err.value)).group(1))
+    assert 0 < failed_at <= sum(lengths) < 5000
+    assert failed_at > sum(lengths[:-1])  # inside the last segment run

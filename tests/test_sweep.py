@@ -75,3 +75,43 @@ def test_sweep_shards_over_several_devices(tmp_path):
         with h5py.File(tmp_path / "two" / name) as a, h5py.File(tmp_path / "one" / name) as b:
             key = "diagnostics/kinetic_energy"
             np.testing.assert_allclose(a[key][()], b[key][()], rtol=1e-10)
+
+
+def test_traced_sweep_compiles_once_and_equals_runs_one_by_one(tmp_path, monkeypatch):
+    """Three Young's moduli are one batch: the step is traced once (a save_every no other test
+    uses keeps the jit cache cold), and each run equals the same run done alone, to round-off."""
+    import jaxapic.simulate as simulate_module
+    from jaxapic.sweep import run_sweep
+
+    traces = []
+    real = simulate_module.make_step
+    monkeypatch.setattr(simulate_module, "make_step", lambda *a: (traces.append(a), real(*a))[1])
+    settings = [*SMALL[:-2], "time.steps=45", "time.save_every=15"]
+    values = ["500", "800", "1000"]
+    rows = run_sweep("configs/colliding_disks.toml", settings, ["physics.youngs_modulus=" + ",".join(values)],
+                     tmp_path / "sweep", log=lambda *_: None)
+    assert len(traces) == 1 and len(rows) == 3
+    monkeypatch.setattr(simulate_module, "make_step", real)
+    for i, E in enumerate(values):
+        config = load_config("configs/colliding_disks.toml", [*settings, f"physics.youngs_modulus={E}"])
+        alone = build(config).run()
+        with h5py.File(tmp_path / "sweep" / f"run_{i:04d}.h5") as f:
+            for name in ("kinetic_energy", "elastic_energy", "angular_momentum"):
+                np.testing.assert_allclose(f["diagnostics"][name][()], alone.diagnostics[name],
+                                           rtol=1e-10, atol=1e-15)
+            np.testing.assert_allclose(f["frames/x"][()], alone.frames["x"], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(f["state/particles/F"][()], alone.state.particles.F, atol=1e-12)
+
+
+def test_a_run_that_blows_up_is_reported_and_gets_no_file(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "run_0007.h5").write_text("left by an earlier sweep")
+    assert main(["sweep", "configs/colliding_disks.toml", *SETS, "--set", "time.allow_unstable=true",
+                 "--over", "time.dt=1e-4,0.01", "--out", str(out), "--quiet"]) == 0
+    log = capsys.readouterr().out
+    assert "run_0001 (time.dt=0.01) went non-finite at step" in log
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["non-finite"] == "" and rows[1]["non-finite"].startswith("step ")
+    assert sorted(p.name for p in out.glob("run_*")) == ["run_0000.h5", "run_0000.xdmf"]

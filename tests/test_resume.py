@@ -1,0 +1,88 @@
+"""Checkpoint and resume: a run killed partway (SIGKILL of a subprocess) leaves a file that reads as
+incomplete, and ``jaxapic run --resume`` finishes it bit for bit as the uninterrupted run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxapic.cli import main
+from jaxapic.io import IncompleteRunError, read_group, read_run
+
+CONFIG = "configs/colliding_disks.toml"
+
+# The child runs the real command and SIGKILLs itself at a chosen point of the k-th frame: just
+# after the checkpoint commit, or after the frame's rows were appended but before its checkpoint.
+KILLER = """
+import os, signal, sys
+import jaxapic.io as io
+from jaxapic.cli import main
+where, k = sys.argv[1], int(sys.argv[2])
+calls = {"append": 0, "checkpoint": 0}
+def patch(name):
+    real = getattr(io.RunWriter, name)
+    def wrapped(self, *a):
+        calls[name] += 1
+        if where == "before_checkpoint" and name == "checkpoint" and calls[name] == k:
+            os.kill(os.getpid(), signal.SIGKILL)
+        real(self, *a)
+        if where == "after_checkpoint" and name == "checkpoint" and calls[name] == k:
+            os.kill(os.getpid(), signal.SIGKILL)
+    setattr(io.RunWriter, name, wrapped)
+patch("append"); patch("checkpoint")
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _datasets(path):
+    with h5py.File(path) as f:
+        return read_group(f), dict(f.attrs)
+
+
+@pytest.mark.parametrize("where, k, precision", [
+    ("after_checkpoint", 3, "float64"),
+    ("before_checkpoint", 4, "float32"),  # the file holds rows past its last checkpoint
+])
+def test_resume_after_kill_is_bit_identical(tmp_path, where, k, precision):
+    settings = ["time.steps=47", "time.save_every=10", "grid.shape=[48,48]", "grid.dx=0.0208333333",
+                f"precision={precision}"]
+    args = ["run", CONFIG, *(a for s in settings for a in ("--set", s)), "--quiet"]
+    full = tmp_path / "full.h5"
+    assert main([*args, "--out", str(full)]) == 0
+    cut = tmp_path / "cut.h5"
+    child = subprocess.run([sys.executable, "-c", KILLER, where, str(k), *args, "--out", str(cut)],
+                           capture_output=True, text=True, check=False)
+    assert child.returncode == -9, child.stderr  # killed, not finished
+    with h5py.File(cut) as f:
+        assert not f.attrs["complete"]
+        assert f.attrs["checkpoint_step"] == 10 * (k - 1 if where == "after_checkpoint" else k - 2)
+    assert not cut.with_suffix(".xdmf").exists()
+    with pytest.raises(IncompleteRunError, match="--resume"):
+        read_run(cut)
+    assert main(["run", "--resume", str(cut), "--quiet"]) == 0
+    got, got_attrs = _datasets(cut)
+    want, want_attrs = _datasets(full)
+    assert set(got) == set(want)
+    for name in want:
+        assert got[name].dtype == want[name].dtype, name
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)  # bit for bit
+    assert got_attrs == want_attrs
+    assert cut.with_suffix(".xdmf").read_text() == full.with_suffix(".xdmf").read_text().replace(
+        "full.h5", "cut.h5")
+
+
+def test_resume_refuses_complete_runs_and_extra_arguments(tmp_path, capsys):
+    out = tmp_path / "a.h5"
+    assert main(["run", CONFIG, "--set", "time.steps=2", "--out", str(out), "--quiet"]) == 0
+    assert main(["run", "--resume", str(out)]) == 2
+    assert "already complete" in capsys.readouterr().err
+    assert main(["run", CONFIG, "--resume", str(out)]) == 2
+    assert "drop CONFIG" in capsys.readouterr().err
+    assert main(["run", "--resume", str(tmp_path / "missing.h5")]) == 2
+    assert "no such output file" in capsys.readouterr().err
+    assert main(["run"]) == 2
+    assert "needs a CONFIG" in capsys.readouterr().err
