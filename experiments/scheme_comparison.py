@@ -1,9 +1,10 @@
 """Every transfer scheme on the same simulations: colliding elastic disks, a spinning elastic disk
 and the mpm88 fluid block, with pic, flip, pic_flip (0.97), rpic, apic and mls_mpm.
 
-For each scene: one figure of total energy (kinetic + affine + elastic + gravitational) and
-angular momentum against time with every scheme on it, one HDF5 file per run (the layout of
-``jaxapic run``), and a table (Markdown and CSV) of the final/initial energy, the angular-momentum
+Each scene is one ``jaxapic sweep`` over ``scheme.name`` (one compiled batch per scheme), written to
+``OUT/<scene>/`` (run_XXXX.h5, summary.csv, summary.png). On top: one figure per scene of total
+energy (kinetic + affine + elastic + gravitational) and angular momentum against time with every
+scheme on it, and a table (Markdown and CSV) of the final/initial energy, the angular-momentum
 drift |L_T - L_0| / sum_p m_p |x_p - x_cm| |v_p| (at t = 0), clamped particles, max CFL and wall
 time.
 
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -26,16 +27,15 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from jaxapic import SCHEMES, __version__  # noqa: E402
-from jaxapic.config import load_config, to_toml  # noqa: E402
-from jaxapic.diagnostics import momentum_scales, total_energy  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import atomic_write, write_run  # noqa: E402
+from jaxapic import SCHEMES  # noqa: E402
+from jaxapic.diagnostics import total_energy  # noqa: E402
+from jaxapic.io import atomic_write, read_run  # noqa: E402
+from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCENES = {
-    "colliding_disks": ("configs/colliding_disks.toml", []),
-    "spinning_disk": ("configs/spinning_disk.toml", []),
-    "mpm88": ("configs/mpm88.toml", []),
+    "colliding_disks": "configs/colliding_disks.toml",
+    "spinning_disk": "configs/spinning_disk.toml",
+    "mpm88": "configs/mpm88.toml",
 }
 QUICK = {"colliding_disks": 1000, "spinning_disk": 400, "mpm88": 800}  # past impact
 STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":", "mls_mpm": (0, (5, 1, 1, 1))}
@@ -45,33 +45,34 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/scheme_comparison", help="output folder")
     parser.add_argument("--quick", action="store_true", help="fewer steps (the make demo run)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     out = Path(args.out)
 
     rows = []
-    for scene, (path, overrides) in SCENES.items():
+    for scene, path in SCENES.items():
+        overrides = [f"time.steps={QUICK[scene]}"] if args.quick else []
+        folder = out / scene
+        summary = run_sweep(path, overrides, ["scheme.name=" + ",".join(SCHEMES)], folder,
+                            log=lambda *_: None, progress=not args.quiet)
         fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-        for name in SCHEMES:
-            extra = [f"scheme.name={name}"] + ([f"time.steps={QUICK[scene]}"] if args.quick else [])
-            config = load_config(path, overrides + extra)
-            exp = build(config)
-            start = time.perf_counter()
-            run = exp.run()
-            elapsed = time.perf_counter() - start
-            write_run(out / f"{scene}_{name}.h5", run.diagnostics, run.frames, to_toml(config), __version__)
-            d = run.diagnostics
+        for row in summary:
+            name = row["scheme.name"]
+            run = read_run(folder / f"{row['run']}.h5")
+            d = run["diagnostics"]
             E, L = total_energy(d), d["angular_momentum"]
+            config = tomllib.loads(run["attrs"]["config"])
             rows.append({
-                "scene": scene, "scheme": name, "steps": config.time.steps, "dt": exp.dt,
-                "particles": exp.particles.num, "final/initial energy": E[-1] / E[0],
-                "angular momentum drift": abs(L[-1] - L[0]) / momentum_scales(exp.particles)["L"],
-                "out of domain": int(d["out_of_domain"].sum()), "max cfl": float(d["cfl"].max()),
-                "wall s": elapsed,
+                "scene": scene, "scheme": name, "steps": config["time"]["steps"],
+                "dt": config["time"]["dt"], "particles": run["frames"]["x"].shape[1],
+                **{k: row[k] for k in ("final/initial energy", "angular momentum drift", "out of domain",
+                                       "max cfl")},
+                "wall s": row["wall s (batch)"], "file": f"{scene}/{row['run']}.h5",
             })
             axes[0].plot(d["time"], E / E[0], linestyle=STYLES[name], lw=2, label=name)
             axes[1].plot(d["time"], L, linestyle=STYLES[name], lw=2, label=name)
             print(f"{scene:16s} {name:9s} E_T/E_0 = {rows[-1]['final/initial energy']:.4f}  "
-                  f"ΔL = {rows[-1]['angular momentum drift']:.2e}  {elapsed:.1f} s", flush=True)
+                  f"ΔL = {rows[-1]['angular momentum drift']:.2e}  {rows[-1]['wall s']:.1f} s", flush=True)
         axes[0].set_title("total energy E / E(0)")
         axes[1].set_title("angular momentum about the origin")
         for ax in axes:
@@ -96,7 +97,8 @@ def main(argv=None):
                      f"{r['wall s']:.1f} |")
     with atomic_write(out / "scheme_comparison.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    print(f"wrote {len(rows)} runs ({out}/<scene>_<scheme>.h5), figures {out}/<scene>.png, "
+    print(f"wrote {len(rows)} runs ({out}/<scene>/run_*.h5, with summary.csv and summary.png), "
+          f"figures {out}/<scene>.png, "
           f"table {out / 'scheme_comparison.md'} and {out / 'scheme_comparison.csv'}")
 
 

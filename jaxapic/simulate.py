@@ -145,7 +145,7 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
     `batched`; first_step is the step of their first row). When `start` is 0 the diagnostics of
     the initial state come first, as a segment of length 1 with first_step 0. With `check_finite`
     (single runs) a NaN or inf stops the run at the end of its segment with a NonFiniteError
-    naming the step and quantity. `progress` shows a tqdm bar with steps/s.
+    naming the step and quantity. `progress` shows a tqdm bar with steps/s (on a terminal).
     """
     from tqdm.auto import tqdm
 
@@ -156,7 +156,7 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
         if check_finite:
             _check_finite(first, 0, float(dt))
         on_segment(state, first, 0)
-    bar = tqdm(total=steps, initial=start, unit="step", disable=not progress, leave=False,
+    bar = tqdm(total=steps, initial=start, unit="step", disable=None if progress else True, leave=False,
                desc=f"{scheme.name}", dynamic_ncols=True)
     with bar:
         step = start
