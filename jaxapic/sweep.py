@@ -183,26 +183,30 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
 
 
 def _plot_summary(rows, curves, path: Path):
+    """Energy and angular momentum of every run; runs that went non-finite are left out."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(13, 4.2))
     swept = [k for k in rows[0] if "." in k]
-    for row, d in zip(rows, curves, strict=True):
+    colours = plt.get_cmap("tab20" if len(rows) <= 20 else "viridis")(np.linspace(0, 1, len(rows)))
+    for row, d, colour in zip(rows, curves, colours, strict=True):
+        if row["non-finite"]:
+            continue
         label = ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in swept)
         E = total_energy(d)
-        ax_E.plot(d["time"], E / E[0] if E[0] != 0 else E, label=label)
+        ax_E.plot(d["time"], E / E[0] if E[0] != 0 else E, label=label, color=colour)
         L = d["angular_momentum"]
-        ax_L.plot(d["time"], L if L.ndim == 1 else np.linalg.norm(L, axis=-1), label=label)
+        ax_L.plot(d["time"], L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=colour)
     ax_E.set_title("total energy E / E(0)")
     ax_L.set_title("angular momentum about the origin (3D: |L|)")
     for ax in (ax_E, ax_L):
         ax.set_xlabel("time")
         ax.grid(alpha=0.3)
-    ax_E.legend(fontsize=7)
-    fig.tight_layout()
+    fig.legend(loc="center right", fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0, 0.74, 1))
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)

@@ -47,7 +47,7 @@ def _datasets(path):
     ("after_checkpoint", 3, "float64"),
     ("before_checkpoint", 4, "float32"),  # the file holds rows past its last checkpoint
 ])
-def test_resume_after_kill_is_bit_identical(tmp_path, where, k, precision):
+def test_resume_after_kill_is_bit_identical(tmp_path, capsys, where, k, precision):
     settings = ["time.steps=47", "time.save_every=10", "grid.shape=[48,48]", "grid.dx=0.0208333333",
                 f"precision={precision}"]
     args = ["run", CONFIG, *(a for s in settings for a in ("--set", s)), "--quiet"]
@@ -63,6 +63,10 @@ def test_resume_after_kill_is_bit_identical(tmp_path, where, k, precision):
     assert not cut.with_suffix(".xdmf").exists()
     with pytest.raises(IncompleteRunError, match="--resume"):
         read_run(cut)
+    assert main(["plot", str(cut), "--out", str(tmp_path / "cut.png")]) == 2
+    assert "cut short" in capsys.readouterr().err
+    assert main(["info", str(cut)]) == 0
+    assert "INCOMPLETE: cut short, checkpointed at step" in capsys.readouterr().out
     assert main(["run", "--resume", str(cut), "--quiet"]) == 0
     got, got_attrs = _datasets(cut)
     want, want_attrs = _datasets(full)
