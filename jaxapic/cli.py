@@ -6,6 +6,7 @@
     jaxapic plot OUT.h5 [OUT2.h5 ...] --out FIG.png
     jaxapic render OUT.h5 --out ANIM.gif     (or .mp4 when an ffmpeg encoder is present)
     jaxapic info OUT.h5
+    jaxapic grad CONFIG.toml --objective NAME --wrt KEY [--wrt ...] [--set ...] [--checkpoints K] [--check]
     jaxapic config [--describe]
 
 Bad input (config keys, scene, initial-state file) is reported as ``jaxapic: error: ...`` with
@@ -15,6 +16,7 @@ exit status 2 before anything is computed or written.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 import tomllib
@@ -104,6 +106,27 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
     return path
 
 
+def execute_grad(args) -> dict:
+    """The JSON object of ``jaxapic grad``: objective, value, grad (and with --check the finite
+    differences and relative errors)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .config import load_config
+    from .experiment import build
+    from .gradients import gradient
+
+    exp = build(load_config(args.config, list(args.set)))
+    target = None
+    if args.target is not None:
+        from .io import read_initial_state
+
+        target = np.asarray(read_initial_state(args.target, exp.grid.ndim).x)
+    result = gradient(exp, args.objective, args.wrt, args.component, target, args.checkpoints, args.mode,
+                      args.check, progress=not args.quiet and sys.stderr.isatty())
+    return result.as_json()
+
+
 def summary(d: dict, elapsed: float) -> str:
     """One paragraph: wall time, angular momentum and energy drift, clamped particles, max CFL."""
     L0, L1 = np.atleast_1d(d["angular_momentum"][0]), np.atleast_1d(d["angular_momentum"][-1])
@@ -145,6 +168,22 @@ def build_parser() -> argparse.ArgumentParser:
     render = sub.add_parser("render", help="animate a run's particles, coloured by speed")
     render.add_argument("run", metavar="OUT.h5")
     render.add_argument("--out", required=True, metavar="ANIM.gif")
+    grad = sub.add_parser("grad", help="gradient of a run's objective with respect to config keys (JSON)")
+    grad.add_argument("config", help="TOML config file")
+    grad.add_argument("--objective", required=True, help="final_kinetic_energy | final_angular_momentum | "
+                      "final_center_of_mass | target_positions")
+    grad.add_argument("--wrt", action="append", default=[], metavar="KEY",
+                      help="a traced config key, e.g. physics.youngs_modulus (repeatable)")
+    grad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    grad.add_argument("--component", type=int, help="axis of final_center_of_mass; 3D final_angular_momentum "
+                      "component (default z)")
+    grad.add_argument("--target", metavar="FILE.h5", help="/particles/x: the target of target_positions")
+    grad.add_argument("--checkpoints", type=int, help="reverse-mode checkpoints (default: diffrax's, "
+                      "about log2 of the steps)")
+    grad.add_argument("--mode", default="reverse", help="reverse (default) or forward")
+    grad.add_argument("--check", action="store_true", help="also central finite differences and the "
+                      "relative error")
+    grad.add_argument("--quiet", action="store_true", help="no progress bar")
     info = sub.add_parser("info", help="config, dataset shapes and final diagnostics of a run")
     info.add_argument("run", metavar="OUT.h5")
     cfg = sub.add_parser("config", help="document the config keys")
@@ -165,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             from .sweep import run_sweep
 
             run_sweep(args.config, args.set, args.over, args.out, progress=not args.quiet)
+        elif args.command == "grad":
+            print(json.dumps(execute_grad(args)))
         elif args.command in ("plot", "render", "info"):
             from . import plotting
 

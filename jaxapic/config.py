@@ -37,7 +37,7 @@ SECTIONS: dict[str, dict[str, Option]] = {
         "name": Option("apic", "str", "transfer scheme", choices=tuple(SCHEMES)),
         "kernel": Option("quadratic", "str", "B-spline interpolation kernel", choices=tuple(KERNELS)),
         "flip_ratio": Option(0.97, "float", "PIC/FLIP blend a of pic_flip (0 = PIC, 1 = FLIP)",
-                             minimum=0.0, maximum=1.0),
+                             minimum=0.0, maximum=1.0, traced=True),
     },
     "grid": {
         "shape": Option((64, 64), "int_vector", "nodes per axis; its length (2 or 3) is the dimension"),
@@ -46,7 +46,7 @@ SECTIONS: dict[str, dict[str, Option]] = {
     },
     "time": {
         "dt": Option(0.0, "float_or_auto", 'time step; 0 = pure P2G -> G2P round trips; "auto" = '
-                     "time.cfl x dx / (wave speed + max initial speed)", minimum=0.0),
+                     "time.cfl x dx / (wave speed + max initial speed)", minimum=0.0, traced=True),
         "steps": Option(100, "int", "number of steps", minimum=0),
         "save_every": Option(10, "int", "particle frames every this many steps (and the last)",
                              minimum=1),
@@ -57,10 +57,10 @@ SECTIONS: dict[str, dict[str, Option]] = {
         "model": Option("none", "str", "material model", choices=MODELS + PLANNED["physics.model"]),
         "material": Option("fixed_corotated", "str", "elastic energy density (model = elastic)",
                            choices=ELASTIC_MATERIALS),
-        "youngs_modulus": Option(1e4, "float", "Young's modulus E (elastic)", positive=True),
-        "poisson_ratio": Option(0.2, "float", "Poisson's ratio nu in (-1, 0.5) (elastic)"),
-        "bulk_modulus": Option(400.0, "float", "bulk modulus K (fluid_wc)", positive=True),
-        "gravity": Option(None, "vector", "gravitational acceleration; default 0"),
+        "youngs_modulus": Option(1e4, "float", "Young's modulus E (elastic)", positive=True, traced=True),
+        "poisson_ratio": Option(0.2, "float", "Poisson's ratio nu in (-1, 0.5) (elastic)", traced=True),
+        "bulk_modulus": Option(400.0, "float", "bulk modulus K (fluid_wc)", positive=True, traced=True),
+        "gravity": Option(None, "vector", "gravitational acceleration; default 0", traced=True),
     },
     "boundary": {
         "kind": Option("none", "str", "domain-wall condition", choices=BOUNDARY_KINDS),
@@ -250,5 +250,7 @@ def describe() -> str:
             later = PLANNED.get(key, ())
             doc += f" ({', '.join(c for c in opt.choices if c not in later)}"
             doc += f"; later: {', '.join(later)})" if later else ")"
+        if opt.traced:
+            doc += " *(traced: batched by sweeps, a `grad --wrt` key)*"
         rows.append(f"| `{key}` | `{default}` | {doc} |")
     return "\n".join(rows)

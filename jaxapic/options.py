@@ -38,6 +38,8 @@ class Option:
         choices: allowed values of a "str" option.
         minimum / maximum: inclusive bounds of a number; ``positive`` requires > 0.
         required: the key must be given.
+        traced: the value only enters the run through arrays (a parameter leaf, dt or an initial
+            velocity), so sweeps batch over it and ``jaxapic grad --wrt`` differentiates by it.
     """
 
     default: Any
@@ -48,6 +50,7 @@ class Option:
     maximum: float | None = None
     positive: bool = False
     required: bool = False
+    traced: bool = False
 
 
 def _is_number(v) -> bool:

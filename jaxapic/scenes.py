@@ -52,6 +52,11 @@ class Scene:
     doc: str
 
 
+def _velocity(value, grid: Grid, dtype):
+    """A velocity option as a (d,) array (0 when absent); traced values pass through (``--wrt``)."""
+    return jnp.zeros(grid.ndim, dtype) if value is None else jnp.asarray(value, dtype)
+
+
 def _extent_point(grid: Grid, fraction: float) -> np.ndarray:
     return grid.lower + fraction * (grid.upper - grid.lower)
 
@@ -62,7 +67,7 @@ def _rotating_disk(p: dict, grid: Grid, dtype, key) -> Particles:
     x, vol = sample_ball(center, radius, grid.dx, p["ppc"], p["jitter"], key, dtype)
     omega = jnp.asarray(p["angular_velocity"], dtype)
     W = skew(omega, grid.ndim)  # omega x r = W r
-    v0 = jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype)
+    v0 = _velocity(p["velocity"], grid, dtype)
     v = v0 + (x - jnp.asarray(center, dtype)) @ W.T
     n = x.shape[0]
     return make_particles(x, v, mass=p["density"] * vol, volume=vol,
@@ -107,7 +112,7 @@ def _taylor_green(p: dict, grid: Grid, dtype, key) -> Particles:
 def _box(p: dict, grid: Grid, dtype, key) -> Particles:
     lo, hi = _box_corners(p, grid)
     x, vol = sample_box(lo, hi, grid.dx, p["ppc"], p["jitter"], key, dtype)
-    v = jnp.broadcast_to(jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype), x.shape)
+    v = jnp.broadcast_to(_velocity(p["velocity"], grid, dtype), x.shape)
     return make_particles(x, v, mass=p["density"] * vol, volume=vol)
 
 
@@ -123,13 +128,12 @@ def _colliding_disks(p: dict, grid: Grid, dtype, key) -> Particles:
     b = np.asarray(p["center_b"] if p["center_b"] is not None else _extent_point(grid, 0.5)
                    + _axis_vector(grid, 0.2 * (grid.upper - grid.lower)[0]))
     radius = p["radius"] or 0.12 * float(np.min(grid.upper - grid.lower))
-    velocity = np.asarray(p["velocity"] if p["velocity"] is not None else _axis_vector(grid, 0.5))
+    velocity = _velocity(p["velocity"] if p["velocity"] is not None else _axis_vector(grid, 0.5), grid, dtype)
     key_a, key_b = jax.random.split(key)
     xa, vol = sample_ball(a, radius, grid.dx, p["ppc"], p["jitter"], key_a, dtype)
     xb, _ = sample_ball(b, radius, grid.dx, p["ppc"], p["jitter"], key_b, dtype)
-    v = np.concatenate([np.broadcast_to(velocity, xa.shape), np.broadcast_to(-velocity, xb.shape)])
-    return make_particles(jnp.concatenate([xa, xb]), jnp.asarray(v, dtype), mass=p["density"] * vol,
-                          volume=vol)
+    v = jnp.concatenate([jnp.broadcast_to(velocity, xa.shape), jnp.broadcast_to(-velocity, xb.shape)])
+    return make_particles(jnp.concatenate([xa, xb]), v, mass=p["density"] * vol, volume=vol)
 
 
 def _falling_block(p: dict, grid: Grid, dtype, key) -> Particles:
@@ -137,7 +141,7 @@ def _falling_block(p: dict, grid: Grid, dtype, key) -> Particles:
     # drawn in the widest float so float32 and float64 runs start from the same positions
     x = jax.random.uniform(key, (p["count"], grid.ndim), jnp.result_type(float), lo, hi).astype(dtype)
     vol = p["particle_volume"] or float(np.prod(hi - lo)) / p["count"]
-    v = jnp.broadcast_to(jnp.asarray(p["velocity"] or np.zeros(grid.ndim), dtype), x.shape)
+    v = jnp.broadcast_to(_velocity(p["velocity"], grid, dtype), x.shape)
     return make_particles(x, v, mass=p["density"] * vol, volume=vol)
 
 
@@ -178,18 +182,20 @@ SCENES: dict[str, Scene] = {
         "radius": Option(None, "float", "radius; default: a quarter of the grid's smallest extent",
                          positive=True),
         "angular_velocity": Option(1.0, "scalar_or_vector",
-                                   "rad/time; 2D a number, 3D a 3-vector (a number spins about z)"),
-        "velocity": Option(None, "vector", "translation velocity added to the rotation; default 0"),
+                                   "rad/time; 2D a number, 3D a 3-vector (a number spins about z)",
+                                   traced=True),
+        "velocity": Option(None, "vector", "translation velocity added to the rotation; default 0",
+                           traced=True),
         **_FILL,
     }, "a disk (2D) or ball (3D) in rigid rotation"),
     "taylor_green": Scene(_taylor_green, {
         **_BOX,
-        "amplitude": Option(1.0, "float", "peak speed U of the vortex field"),
+        "amplitude": Option(1.0, "float", "peak speed U of the vortex field", traced=True),
         **_FILL,
     }, "one period of the Taylor-Green vortex field filling a box"),
     "box": Scene(_box, {
         **_BOX,
-        "velocity": Option(None, "vector", "uniform velocity; default 0"),
+        "velocity": Option(None, "vector", "uniform velocity; default 0", traced=True),
         **_FILL,
     }, "a box of particles with a uniform velocity"),
     "colliding_disks": Scene(_colliding_disks, {
@@ -197,13 +203,13 @@ SCENES: dict[str, Scene] = {
         "center_b": Option(None, "vector", "centre of the second disk; default 70% along x"),
         "radius": Option(None, "float", "radius of both; default 12% of the smallest extent", positive=True),
         "velocity": Option(None, "vector", "velocity of the first disk (the second: minus it); "
-                           "default 0.5 along x"),
+                           "default 0.5 along x", traced=True),
         **_FILL,
     }, "two elastic disks (3D: balls) flying at each other"),
     "falling_block": Scene(_falling_block, {
         **_BOX,
         "count": Option(1000, "int", "number of particles, uniform at random in the box", minimum=1),
-        "velocity": Option(None, "vector", "initial velocity; default 0"),
+        "velocity": Option(None, "vector", "initial velocity; default 0", traced=True),
         "density": _FILL["density"],
         "particle_volume": Option(None, "float", "volume of each particle; default box volume / count",
                                   positive=True),
@@ -219,7 +225,8 @@ SCENES: dict[str, Scene] = {
         "length": Option(None, "float", "free length L from the fixed end; default half the x extent",
                          positive=True),
         "width": Option(None, "float", "transverse size; default 10% of the smallest extent", positive=True),
-        "amplitude": Option(0.1, "float", "tip velocity v0 of the first mode v_x = v0 sin(pi s / 2L)"),
+        "amplitude": Option(0.1, "float", "tip velocity v0 of the first mode v_x = v0 sin(pi s / 2L)",
+                            traced=True),
         **_FILL,
     }, "an elastic bar fixed at one end in its first axial mode"),
     "file": Scene(_file, {
@@ -260,3 +267,11 @@ def build_scene(kind: str, params: dict, grid: Grid, dtype, seed: int) -> Partic
     if kind not in SCENES:
         raise ConfigError(f'scene.kind = "{kind}": unknown scene; allowed: {", ".join(SCENES)}')
     return SCENES[kind].build(params, grid, dtype, jax.random.key(seed))
+
+
+def traced_value(kind: str, key: str, params: dict, grid: Grid):
+    """The value a traced scene key takes in the scene (its default filled in), as a float array."""
+    value = params.get(key)
+    if value is None:  # only velocities default to None among the traced keys
+        value = _axis_vector(grid, 0.5) if kind == "colliding_disks" else np.zeros(grid.ndim)
+    return np.asarray(value, float)

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
+import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,19 +93,69 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
     return diag
 
 
-def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int):
-    """`length` steps from `state` in one ``lax.scan``: (state, observations, each (length, ...)).
+class StepSolver(diffrax.AbstractSolver):
+    """A diffrax solver whose step is one jaxapic step (``step.make_step``).
 
-    This is the library's time loop; runs and sweeps call it once per frame interval.
+    Solver time counts steps: ``diffeqsolve(..., t0=k, t1=k + n, dt0=1)`` with `ConstantStepSize`
+    takes n steps; the physical Delta t and the `Params` travel in ``args = (params, dt)``, so
+    they are differentiable like any other input. diffrax promotes integer leaves of the state to
+    the time dtype (the particles' float dtype); `step` casts its result back to the dtypes it was
+    given, and `solve` restores the caller's dtypes at the end.
     """
+
+    step_fn: Callable = eqx.field(static=True)
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def order(self, terms):
+        return None
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        params, dt = args
+        y1 = jax.tree.map(lambda new, old: new.astype(old.dtype), self.step_fn(y0, params, dt), y0)
+        return y1, None, {"y0": y0, "y1": y1}, None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        raise NotImplementedError("StepSolver is a discrete map; it has no vector field to evaluate")
+
+
+_NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a term; StepSolver ignores it
+
+
+def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int,
+          adjoint: diffrax.AbstractAdjoint | None = None,
+          progress_meter: diffrax.AbstractProgressMeter | None = None):
+    """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
+    (length, ...), the `observe` diagnostics after every step, recorded with ``SaveAt(steps=True,
+    fn=...)``).
+
+    This is the library's time loop; runs and sweeps call it once per frame interval, gradients
+    (``jaxapic.gradients``) once for a whole run. `adjoint` defaults to diffrax's
+    ``RecursiveCheckpointAdjoint()``; ``RecursiveCheckpointAdjoint(checkpoints=k)`` bounds the
+    memory of reverse mode to about k states, ``diffrax.ForwardMode()`` allows ``jax.jvp``.
+    """
+    dtype = state.particles.x.dtype
     step = make_step(scheme, physics, boundary, grid)
-    look = partial(observe, params=params, dt=dt, grid=grid, scheme=scheme, physics=physics)
+    look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
+    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=look), diffrax.SubSaveAt(t1=True)])
+    solution = diffrax.diffeqsolve(
+        _NO_VECTOR_FIELD, StepSolver(step), jnp.zeros((), dtype), jnp.asarray(length, dtype),
+        jnp.ones((), dtype), state, (params, dt), saveat=saveat, max_steps=max(length, 1),
+        adjoint=adjoint or diffrax.RecursiveCheckpointAdjoint(),
+        progress_meter=progress_meter or diffrax.NoProgressMeter(),
+    )
+    observations, last = solution.ys
+    last = jax.tree.map(lambda y, like: y[-1].astype(like.dtype), last, state)
+    return last, observations
 
-    def one(state, _):
-        state = step(state, params, dt)
-        return state, look(state)
 
-    return jax.lax.scan(one, state, None, length)
+def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int):
+    """`length` steps from `state`: (state, observations, each (length, ...)); `solve` with the
+    default adjoint."""
+    return solve(state, params, dt, scheme, physics, boundary, grid, length)
 
 
 STATIC = ("scheme", "physics", "boundary", "grid")

@@ -51,7 +51,7 @@ def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "n s d"], grid: G
 def gather_from_nodes(field: Float[Array, "*shape d"], st: Stencil) -> Float[Array, "n s d"]:
     """The node values of a vector field at every stencil node, (n, s, d); 0 outside the grid."""
     d = field.shape[-1]
-    return field.reshape(-1, d).at[st.flat].get(mode="fill", fill_value=0)
+    return jnp.asarray(field).reshape(-1, d).at[st.flat].get(mode="fill", fill_value=0)
 
 
 def interpolate(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Float[Array, "n d"]:

@@ -1,0 +1,219 @@
+"""Gradients: check_grads on the transfers and one step for every scheme, whole runs against central
+finite differences, checkpointing, forward = reverse, the grad CLI, and finiteness at rest."""
+
+from __future__ import annotations
+
+import json
+
+import diffrax
+import equinox as eqx
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxapic import SCHEMES, Grid, make_particles, make_scheme
+from jaxapic.cli import main
+from jaxapic.config import load_config
+from jaxapic.experiment import build
+from jaxapic.gradients import gradient, initial_values, objective_function, run_objective
+from jaxapic.options import ConfigError
+from jaxapic.physics.boundary import Boundary
+from jaxapic.physics.materials import MaterialParams
+from jaxapic.step import Params, Physics, initial_state, make_step
+
+TINY = {2: Grid((8, 8), 0.125), 3: Grid((7, 7, 7), 1 / 7)}
+
+
+def tiny_particles(d: int, n: int = 5, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    F = np.eye(d) + 0.05 * rng.normal(size=(n, d, d))
+    return make_particles(rng.uniform(0.4, 0.6, (n, d)), rng.normal(size=(n, d)),
+                          mass=rng.uniform(0.5, 1.5, n), volume=np.full(n, 1e-2),
+                          C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("name", list(SCHEMES))
+def test_check_grads_of_p2g_g2p_and_a_step(name, d):
+    """fwd and rev, order 1, float64, against jax.test_util's finite differences."""
+    grid, scheme = TINY[d], make_scheme(name, "quadratic")
+    p = scheme.prepare(tiny_particles(d))
+    params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
+                    material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3)))
+
+    def p2g(x, v, C):
+        g = scheme.p2g(eqx.tree_at(lambda q: (q.x, q.v, q.C), p, (x, v, C)), grid, params.scheme)
+        return g.mass, g.velocity
+
+    def g2p(v, C, grid_velocity):
+        q = eqx.tree_at(lambda q: (q.v, q.C), p, (v, C))
+        before = scheme.p2g(p, grid, params.scheme)
+        after = eqx.tree_at(lambda g: g.velocity, before, grid_velocity)
+        out = scheme.g2p(q, before, after, grid, params.scheme)
+        return out.v, out.C
+
+    step = make_step(scheme, Physics("elastic"), Boundary("slip", 2), grid)
+    state = initial_state(p, scheme, grid)
+
+    def one_step(x, v, F, E, dt):
+        q = eqx.tree_at(lambda q: (q.x, q.v, q.F), p, (x, v, F))
+        s = step(eqx.tree_at(lambda s: s.particles, state, q),
+                 eqx.tree_at(lambda a: a.material.youngs_modulus, params, E), dt)
+        return s.particles.x, s.particles.v, s.particles.C, s.particles.F
+
+    velocity = scheme.p2g(p, grid, params.scheme).velocity
+    for f, args in ((p2g, (p.x, p.v, p.C)), (g2p, (p.v, p.C, velocity)),
+                    (one_step, (p.x, p.v, p.F, jnp.asarray(50.0), jnp.asarray(1e-3)))):
+        check_grads(jax.jit(f), args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+SMALL_DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
+               "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.steps=60"]
+
+
+def disks(*extra):
+    return build(load_config("configs/colliding_disks.toml", [*SMALL_DISKS, *extra]))
+
+
+@pytest.mark.parametrize("name", list(SCHEMES))
+def test_whole_run_gradient_matches_central_differences(name):
+    """60 steps through the impact, float64: E, the disks' velocity and dt, error < 1e-5."""
+    exp = disks(f"scheme.name={name}")
+    result = gradient(exp, "final_kinetic_energy", ["physics.youngs_modulus", "scene.velocity", "time.dt"],
+                      check=True)
+    for key, err in result.relative_error.items():
+        assert err < 1e-5, (key, result.grad[key], result.finite_difference[key])
+    assert result.grad["physics.youngs_modulus"] != 0 and result.grad["time.dt"] != 0
+
+
+def test_checkpointing_and_forward_mode_give_the_same_gradient():
+    exp = disks("scheme.name=pic_flip", "time.steps=24")
+    wrt = ["scheme.flip_ratio", "physics.poisson_ratio", "physics.gravity"]
+    values = initial_values(exp, wrt)
+    grads = {}
+    for label, adjoint in [("every step", diffrax.RecursiveCheckpointAdjoint(checkpoints=24)),
+                           ("4 checkpoints", diffrax.RecursiveCheckpointAdjoint(checkpoints=4)),
+                           ("diffrax default", diffrax.RecursiveCheckpointAdjoint())]:
+        f = objective_function(exp, wrt, "final_angular_momentum", adjoint=adjoint)
+        grads[label] = jax.grad(f)(values)
+    f = objective_function(exp, wrt, "final_angular_momentum", adjoint=diffrax.ForwardMode())
+    grads["forward"] = jax.jacfwd(f)(values)
+    reference = grads.pop("every step")
+    for label, g in grads.items():
+        for key in wrt:
+            np.testing.assert_allclose(g[key], reference[key], rtol=1e-11, atol=1e-15,
+                                       err_msg=f"{label} {key}")
+
+
+def test_gradient_with_respect_to_the_initial_particles():
+    """run_objective differentiates by every particle field; check one direction of x, v, C and F."""
+    exp = disks("time.steps=20")
+    f = jax.jit(run_objective(exp, "final_kinetic_energy"))
+    p = exp.particles
+    g = jax.grad(f)(p, exp.params, exp.dt)
+    rng = np.random.default_rng(0)
+    for field in ("x", "v", "C", "F"):
+        direction = jnp.asarray(rng.normal(size=getattr(p, field).shape))
+        h = 1e-6
+        shifted = [eqx.tree_at(lambda q, field=field: getattr(q, field), p,
+                               getattr(p, field) + s * h * direction) for s in (1, -1)]
+        fd = (f(shifted[0], exp.params, exp.dt) - f(shifted[1], exp.params, exp.dt)) / (2 * h)
+        np.testing.assert_allclose(jnp.sum(getattr(g, field) * direction), fd, rtol=1e-6, atol=1e-10,
+                                   err_msg=field)
+
+
+def test_objectives_are_the_numbers_of_the_output_file(tmp_path):
+    out = tmp_path / "run.h5"
+    sets = [a for s in [*SMALL_DISKS, "time.steps=30", "time.save_every=7"] for a in ("--set", s)]
+    assert main(["run", "configs/colliding_disks.toml", *sets, "--out", str(out), "--quiet"]) == 0
+    exp = disks("time.steps=30", "time.save_every=7")
+    with h5py.File(out) as f:
+        ke, L = f["diagnostics/kinetic_energy"][-1], f["diagnostics/angular_momentum"][-1]
+        x, m = f["frames/x"][-1], f["state/particles/mass"][()]
+    com = np.sum(m * x[:, 1]) / np.sum(m)
+    cases = [("final_kinetic_energy", ke, None), ("final_angular_momentum", L, None),
+             ("final_center_of_mass", com, 1)]
+    for objective, want, component in cases:
+        got = jax.jit(run_objective(exp, objective, component))(exp.particles, exp.params, exp.dt)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=objective)
+
+
+def test_grad_cli_prints_json_matching_the_api(tmp_path, capsys):
+    target = tmp_path / "target.h5"
+    exp = disks("time.steps=20")
+    with h5py.File(target, "w") as f:
+        f["/particles/x"] = np.asarray(exp.particles.x) + 0.01
+        f["/particles/v"] = np.zeros_like(np.asarray(exp.particles.x))
+        f["/particles/mass"] = np.asarray(exp.particles.mass)
+        f["/particles/volume"] = np.asarray(exp.particles.volume)
+    sets = [a for s in [*SMALL_DISKS, "time.steps=20"] for a in ("--set", s)]
+    code = main(["grad", "configs/colliding_disks.toml", *sets, "--objective", "target_positions", "--target",
+                 str(target), "--wrt", "scene.velocity", "--wrt", "time.dt", "--checkpoints", "5", "--check"])
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"objective", "value", "grad", "finite_difference", "relative_error"}
+    api = gradient(exp, "target_positions", ["scene.velocity", "time.dt"],
+                   target=np.asarray(exp.particles.x) + 0.01, checkpoints=5)
+    assert printed["objective"] == "target_positions"
+    np.testing.assert_allclose(printed["value"], api.value, rtol=1e-13)
+    np.testing.assert_allclose(printed["grad"]["scene.velocity"], api.grad["scene.velocity"], rtol=1e-12)
+    np.testing.assert_allclose(printed["grad"]["time.dt"], api.grad["time.dt"], rtol=1e-12)
+    assert max(printed["relative_error"].values()) < 1e-5
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--objective", "final_speed", "--wrt", "time.dt"], '--objective "final_speed": allowed'),
+    (["--objective", "final_kinetic_energy", "--wrt", "grid.dx"], "--wrt grid.dx: not a traced key"),
+    (["--objective", "final_kinetic_energy"], "needs at least one --wrt"),
+    (["--objective", "final_center_of_mass", "--wrt", "time.dt"], "needs --component"),
+    (["--objective", "target_positions", "--wrt", "time.dt"], "needs --target"),
+    (["--objective", "final_kinetic_energy", "--wrt", "time.dt", "--checkpoints", "0"], "--checkpoints 0"),
+])
+def test_bad_grad_requests_are_clear_errors(capsys, args, message):
+    sets = [a for s in [*SMALL_DISKS, "time.steps=2"] for a in ("--set", s)]
+    assert main(["grad", "configs/colliding_disks.toml", *sets, *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+
+
+AT_REST = [(m, mat, "slip", stretch, (2, 3)) for m, mat in [("elastic", "fixed_corotated"),
+                                                             ("elastic", "neo_hookean"),
+                                                             ("fluid_wc", "fixed_corotated")]
+           for stretch in (1.0, 1.5)]
+AT_REST += [("elastic", "fixed_corotated", wall, 1.5, (3,)) for wall in ("sticky", "separate")]
+
+
+@pytest.mark.parametrize("model, material, boundary, stretch, dims", AT_REST,
+                         ids=[f"{m}-{mat}-{b}-F={s}I" for m, mat, b, s, _ in AT_REST])
+def test_gradients_at_rest_are_finite(model, material, boundary, stretch, dims):
+    """A block at rest (F = I, or a uniform stretch: repeated singular values) resting on a wall:
+    the gradient of a 10-step run by every particle field and parameter is finite, for every
+    material and wall kind."""
+    for d in dims:
+        grid = TINY[d]
+        scheme = make_scheme("apic", "quadratic")
+        p = tiny_particles(d, n=6, seed=d)
+        F = jnp.broadcast_to(stretch * jnp.eye(d), p.F.shape)
+        p = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p,
+                        (jnp.clip(p.x, 0.4, 0.6).at[:, 1].set(0.3), jnp.zeros_like(p.v), jnp.zeros_like(p.C),
+                         F, jnp.full(p.J.shape, stretch ** d)))
+        step = make_step(scheme, Physics(model, material), Boundary(boundary, 3), grid)
+        params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
+                        material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3), jnp.asarray(40.0)))
+
+        def loss(particles, params, scheme=scheme, grid=grid, step=step):
+            s = initial_state(particles, scheme, grid)
+            s = jax.lax.fori_loop(0, 10, lambda _, s: step(s, params, 1e-3), s)
+            return jnp.sum(s.particles.x ** 2) + jnp.sum(s.particles.v ** 2) + jnp.sum(s.particles.F)
+
+        grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, params)
+        for leaf in jax.tree.leaves(grads):
+            assert np.all(np.isfinite(leaf)), (d, model, material, boundary)
+
+
+def test_wrt_validation_names_the_allowed_keys():
+    with pytest.raises(ConfigError, match="allowed: .*scheme.flip_ratio.*scene.velocity"):
+        initial_values(disks(), ["scene.radius"])
