@@ -57,8 +57,10 @@ def traced_keys(exp: Experiment) -> list[str]:
     return keys
 
 
-def _check_objective(exp: Experiment, objective: str, component: int | None, target) -> None:
+def _check_objective(exp: Experiment, objective, component: int | None, target) -> None:
     d = exp.grid.ndim
+    if callable(objective):
+        return
     if objective not in OBJECTIVES:
         raise ConfigError(f'--objective "{objective}": allowed: {", ".join(OBJECTIVES)}')
     if objective == "final_center_of_mass" and component is None:
@@ -76,8 +78,11 @@ def _check_objective(exp: Experiment, objective: str, component: int | None, tar
                               f"{exp.particles.num} particles in {d}D")
 
 
-def objective_value(objective: str, last, diagnostics: dict, component=None, target=None):
-    """The scalar `objective` of a run's final state and its last diagnostics (name -> value)."""
+def objective_value(objective, last, diagnostics: dict, component=None, target=None):
+    """The scalar `objective` of a run's final state and its last diagnostics (name -> value);
+    `objective` is a name of OBJECTIVES or a function (final state, last diagnostics) -> scalar."""
+    if callable(objective):
+        return objective(last, diagnostics)
     if objective == "final_kinetic_energy":
         return diagnostics["kinetic_energy"]
     if objective == "final_angular_momentum":
@@ -89,7 +94,7 @@ def objective_value(objective: str, last, diagnostics: dict, component=None, tar
     return jnp.mean(jnp.sum((p.x - jnp.asarray(target, p.x.dtype)) ** 2, axis=-1))
 
 
-def run_objective(exp: Experiment, objective: str, component=None, target=None,
+def run_objective(exp: Experiment, objective, component=None, target=None,
                   adjoint: diffrax.AbstractAdjoint | None = None,
                   progress_meter: diffrax.AbstractProgressMeter | None = None) -> Callable:
     """f(particles, params, dt) -> the objective after ``exp.config.time.steps`` steps: differentiable
@@ -138,7 +143,7 @@ def initial_values(exp: Experiment, wrt: list[str]) -> dict:
     return values
 
 
-def objective_function(exp: Experiment, wrt: list[str], objective: str, component=None, target=None,
+def objective_function(exp: Experiment, wrt: list[str], objective, component=None, target=None,
                        adjoint: diffrax.AbstractAdjoint | None = None,
                        progress_meter: diffrax.AbstractProgressMeter | None = None) -> Callable:
     """f(values: {key: array}) -> the objective, with each key in `wrt` set to its value and every

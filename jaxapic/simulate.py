@@ -127,7 +127,7 @@ _NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a 
 
 def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int,
           adjoint: diffrax.AbstractAdjoint | None = None,
-          progress_meter: diffrax.AbstractProgressMeter | None = None):
+          progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None):
     """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
     (length, ...), the `observe` diagnostics after every step, recorded with ``SaveAt(steps=True,
     fn=...)``).
@@ -136,10 +136,15 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     (``jaxapic.gradients``) once for a whole run. `adjoint` defaults to diffrax's
     ``RecursiveCheckpointAdjoint()``; ``RecursiveCheckpointAdjoint(checkpoints=k)`` bounds the
     memory of reverse mode to about k states, ``diffrax.ForwardMode()`` allows ``jax.jvp``.
+    ``save(state)`` replaces the diagnostics by any pytree of the state recorded after every step
+    (a tip trajectory, say).
     """
     dtype = state.particles.x.dtype
     step = make_step(scheme, physics, boundary, grid)
-    look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
+    if save is None:
+        look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
+    else:
+        look = lambda t, y, args: save(jax.tree.map(lambda a, like: a.astype(like.dtype), y, state))  # noqa: E731
     saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=look), diffrax.SubSaveAt(t1=True)])
     solution = diffrax.diffeqsolve(
         _NO_VECTOR_FIELD, StepSolver(step), jnp.zeros((), dtype), jnp.asarray(length, dtype),

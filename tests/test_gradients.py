@@ -217,3 +217,23 @@ def test_gradients_at_rest_are_finite(model, material, boundary, stretch, dims):
 def test_wrt_validation_names_the_allowed_keys():
     with pytest.raises(ConfigError, match="allowed: .*scheme.flip_ratio.*scene.velocity"):
         initial_values(disks(), ["scene.radius"])
+
+
+def _experiment(name):
+    import runpy
+
+    return runpy.run_path(f"experiments/{name}.py", run_name="experiment")
+
+
+def test_inverse_youngs_modulus_converges(tmp_path):
+    """The coarse bar: from E/2 to within 1% of E in at most 200 Adam iterations (measured: 35)."""
+    history = _experiment("inverse_youngs_modulus")["main"](["--quick", "--out", str(tmp_path)])
+    assert history[-1]["relative error"] < 0.01 and history[-1]["iteration"] <= 200
+    assert history[0]["relative error"] == pytest.approx(0.5)
+    assert (tmp_path / "inverse_youngs_modulus.png").exists()
+
+
+@pytest.mark.slow
+def test_inverse_youngs_modulus_converges_at_full_resolution(tmp_path):
+    history = _experiment("inverse_youngs_modulus")["main"](["--out", str(tmp_path)])
+    assert history[-1]["relative error"] < 0.01 and history[-1]["iteration"] <= 200

@@ -1,0 +1,106 @@
+"""The Jacobian of one Delta t = 0 round trip, d (v, C)_out / d (v, C)_in, and its spectrum.
+
+On a small disk, for pic, flip, pic_flip (0.97), rpic and apic (quadratic kernel, 2D): the map
+(v_p, C_p) -> P2G -> G2P -> (v_p', C_p') is linear, so its Jacobian (``jax.jacfwd``) is the
+transfer itself. Its eigenvalues show the mechanism of dissipation: PIC projects (eigenvalues in
+[0, 1]; whatever the grid cannot hold is lost each trip), FLIP is the identity on v, APIC keeps
+the affine modes as well (more eigenvalues at 1), RPIC keeps the rotational part of C only.
+Writes transfer_jacobian.png (|eigenvalue| against mode, sorted) and transfer_jacobian.md/.csv
+(dimension, modes kept with |eigenvalue| > 0.999, trace / dimension).
+
+    python experiments/transfer_jacobian.py --out results/transfer_jacobian
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic import Grid, SchemeParams, make_particles, make_scheme, sample_ball  # noqa: E402
+from jaxapic.io import atomic_write  # noqa: E402
+
+SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
+
+
+def round_trip_jacobian(name: str, grid: Grid, particles, flip_ratio=0.97) -> np.ndarray:
+    """d (v, C)_out / d (v, C)_in, (n (d + d^2), n (d + d^2)), of one P2G -> G2P trip."""
+    scheme = make_scheme(name, "quadratic")
+    p = scheme.prepare(particles)
+    n, d = p.x.shape
+    params = SchemeParams(jnp.asarray(flip_ratio))
+
+    def trip(z):
+        v, C = z[: n * d].reshape(n, d), z[n * d:].reshape(n, d, d)
+        q = scheme.prepare(eqx.tree_at(lambda q: (q.v, q.C), p, (v, C)))
+        g = scheme.p2g(q, grid, params)
+        out = scheme.g2p(q, g, g, grid, params)
+        return jnp.concatenate([out.v.reshape(-1), out.C.reshape(-1)])
+
+    z0 = jnp.concatenate([p.v.reshape(-1), p.C.reshape(-1)])
+    return np.asarray(jax.jacfwd(trip)(z0))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/transfer_jacobian")
+    parser.add_argument("--cells", type=int, default=12, help="grid nodes per axis")
+    args = parser.parse_args(argv)
+    grid = Grid((args.cells, args.cells), 1.0 / args.cells)
+    x, vol = sample_ball([0.5, 0.5], 0.2, grid.dx, ppc=2, jitter=0.5, key=jax.random.key(0))
+    particles = make_particles(x, jnp.zeros_like(x), mass=vol, volume=vol)
+    n, d = x.shape
+    rows, spectra = [], {}
+    for name in SCHEMES:
+        J = round_trip_jacobian(name, grid, particles)
+        eig = np.sort(np.abs(np.linalg.eigvals(J)))[::-1]
+        eig_v = np.sort(np.abs(np.linalg.eigvals(J[: n * d, : n * d])))[::-1]
+        spectra[name] = eig
+        rows.append({"scheme": name, "dimension": J.shape[0], "kept (|λ| > 0.999)": int(np.sum(eig > 0.999)),
+                     "kept, velocity block": int(np.sum(eig_v > 0.999)),
+                     "trace / dimension": float(np.trace(J) / J.shape[0])})
+        print(f"{name:9s} modes kept {rows[-1]['kept (|λ| > 0.999)']:4d} of {J.shape[0]} "
+              f"(velocity block {rows[-1]['kept, velocity block']} of {n * d}), "
+              f"trace/dim {rows[-1]['trace / dimension']:.3f}", flush=True)
+    out = Path(args.out)
+    with atomic_write(out / "transfer_jacobian.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| scheme | dim (v, C) | modes kept | of velocity block | trace / dim |",
+             "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['scheme']} | {r['dimension']} | {r['kept (|λ| > 0.999)']} | "
+              f"{r['kept, velocity block']} | {r['trace / dimension']:.3f} |" for r in rows]
+    with atomic_write(out / "transfer_jacobian.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, eig in spectra.items():
+        ax.plot(np.arange(len(eig)) / len(eig), eig, lw=2, label=name)
+    ax.axvline(n * d / len(eig), color="k", lw=0.8, ls=":")
+    ax.text(n * d / len(eig), 0.5, "  n d (velocity dofs)", fontsize=8)
+    ax.set(xlabel="mode (sorted), fraction of n (d + d²)", ylabel="|eigenvalue|",
+           title=f"one Δt = 0 round trip on a disk of {n} particles ({args.cells}² grid)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_write(out / "transfer_jacobian.png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    print(f"wrote {out}/transfer_jacobian.png, .md and .csv")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
