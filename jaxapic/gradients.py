@@ -103,14 +103,15 @@ def run_objective(exp: Experiment, objective, component=None, target=None,
     steps = exp.config.time.steps
 
     def f(particles: Particles, params: Params, dt):
+        def value(state):
+            diag = observe(state, params, dt, exp.grid, exp.scheme, exp.physics)
+            return objective_value(objective, state, diag, component, target)
+
         state = initial_state(particles, exp.scheme, exp.grid)
         if steps == 0:
-            last, diag = state, observe(state, params, dt, exp.grid, exp.scheme, exp.physics)
-        else:
-            last, obs = solve(state, params, dt, exp.scheme, exp.physics, exp.boundary, exp.grid, steps,
-                              adjoint=adjoint, progress_meter=progress_meter)
-            diag = jax.tree.map(lambda a: a[-1], obs)
-        return objective_value(objective, last, diag, component, target)
+            return value(state)
+        return solve(state, params, dt, exp.scheme, exp.physics, exp.boundary, exp.grid, steps,
+                     adjoint=adjoint, progress_meter=progress_meter, save=lambda s: s.time, final=value)[0]
 
     return f
 

@@ -87,7 +87,7 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
     if material is not None:
         psi = jax.vmap(material.energy_density, in_axes=(0, 0, None))(p.F, p.J, params.material)
         diag["elastic_energy"] = jnp.sum(p.volume.astype(wide) * psi.astype(wide))
-    diag["out_of_domain"] = state.out_of_domain
+    diag["out_of_domain"] = state.out_of_domain.astype(wide)  # float: diffrax fills save buffers with inf
     speed = jnp.sqrt(jnp.max(jnp.sum(p.v.astype(wide) ** 2, axis=-1)))
     diag["cfl"] = speed * jnp.asarray(dt, wide) / grid.dx
     return diag
@@ -127,7 +127,8 @@ _NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a 
 
 def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int,
           adjoint: diffrax.AbstractAdjoint | None = None,
-          progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None):
+          progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None,
+          final: Callable | None = None):
     """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
     (length, ...), the `observe` diagnostics after every step, recorded with ``SaveAt(steps=True,
     fn=...)``).
@@ -137,15 +138,20 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     ``RecursiveCheckpointAdjoint()``; ``RecursiveCheckpointAdjoint(checkpoints=k)`` bounds the
     memory of reverse mode to about k states, ``diffrax.ForwardMode()`` allows ``jax.jvp``.
     ``save(state)`` replaces the diagnostics by any pytree of the state recorded after every step
-    (a tip trajectory, say).
+    (a tip trajectory, say); ``final(state)`` replaces the returned final state by any pytree of
+    it (an objective: then no copy of the state is saved at t1).
     """
     dtype = state.particles.x.dtype
     step = make_step(scheme, physics, boundary, grid)
+    native = lambda y: jax.tree.map(lambda a, like: a.astype(like.dtype), y, state)  # noqa: E731
     if save is None:
         look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
     else:
-        look = lambda t, y, args: save(jax.tree.map(lambda a, like: a.astype(like.dtype), y, state))  # noqa: E731
-    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=look), diffrax.SubSaveAt(t1=True)])
+        look = lambda t, y, args: save(native(y))  # noqa: E731
+    # the state is saved as diffrax holds it (integer leaves promoted: their save buffers start as inf)
+    last = (lambda t, y, args: y) if final is None else (lambda t, y, args: final(native(y)))
+    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=look),
+                                  diffrax.SubSaveAt(t1=True, fn=last)])
     solution = diffrax.diffeqsolve(
         _NO_VECTOR_FIELD, StepSolver(step), jnp.zeros((), dtype), jnp.asarray(length, dtype),
         jnp.ones((), dtype), state, (params, dt), saveat=saveat, max_steps=max(length, 1),
@@ -153,8 +159,8 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
         progress_meter=progress_meter or diffrax.NoProgressMeter(),
     )
     observations, last = solution.ys
-    last = jax.tree.map(lambda y, like: y[-1].astype(like.dtype), last, state)
-    return last, observations
+    last = jax.tree.map(lambda y: y[-1], last)
+    return (native(last) if final is None else last), observations
 
 
 def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int):

@@ -1,0 +1,116 @@
+"""How noisy is a gradient through each transfer? The spread of d (final kinetic energy) / d E and
+d / d nu across jittered samplings of the same colliding disks.
+
+For pic, flip, pic_flip (0.97), apic and mls_mpm: --seeds particle samplings of the colliding
+disks (jitter 0.5; the particle count does not depend on the seed, so the samplings stack), and
+the gradient of the final kinetic energy by Young's modulus and Poisson's ratio for all of them
+as one ``vmap(grad(...))`` batch through the whole run. A transfer whose gradient changes sign or
+size from one sampling to the next gives no usable descent direction. Writes gradient_noise.md
+and .csv (mean, standard deviation and their ratio per scheme and parameter) and
+gradient_noise.png (every sample and the mean, divided by its scheme's RMS gradient).
+
+    python experiments/gradient_noise.py --out results/gradient_noise [--seeds 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic.config import load_config  # noqa: E402
+from jaxapic.experiment import build  # noqa: E402
+from jaxapic.gradients import run_objective  # noqa: E402
+from jaxapic.io import atomic_write  # noqa: E402
+
+SCHEMES = ("pic", "flip", "pic_flip", "apic", "mls_mpm")
+SETTINGS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
+            "scene.radius=0.14", "scene.jitter=0.5"]
+
+
+def seed_gradients(name: str, seeds: int, steps: int):
+    """(seeds, 2) gradients [d KE / d E, d KE / d nu] and the seeds' mean final kinetic energy."""
+    exps = [build(load_config("configs/colliding_disks.toml", [*SETTINGS, f"scheme.name={name}",
+                                                               f"time.steps={steps}", f"seed={s}"]))
+            for s in range(seeds)]
+    exp = exps[0]
+    dts = {e.dt for e in exps}
+    if len(dts) != 1:  # the auto dt depends on the particles only through the max speed
+        raise ValueError(f"seeds give different dt: {dts}")
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *[e.particles for e in exps])
+    f = run_objective(exp, "final_kinetic_energy")
+
+    def per_seed(particles):
+        value, g = jax.value_and_grad(f, argnums=1)(particles, exp.params, exp.dt)
+        return value, jnp.stack([g.material.youngs_modulus, g.material.poisson_ratio])
+
+    values, grads = jax.jit(jax.vmap(per_seed))(stacked)
+    return np.asarray(grads), np.asarray(values), exp
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/gradient_noise")
+    parser.add_argument("--seeds", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=300, help="steps (past the impact at the default)")
+    args = parser.parse_args(argv)
+    rows, samples = [], {}
+    for name in SCHEMES:
+        start = time.perf_counter()
+        grads, values, exp = seed_gradients(name, args.seeds, args.steps)
+        seconds = time.perf_counter() - start
+        samples[name] = grads
+        for j, param in enumerate(("youngs_modulus", "poisson_ratio")):
+            mean, std = float(np.mean(grads[:, j])), float(np.std(grads[:, j], ddof=1))
+            rows.append({"scheme": name, "parameter": param, "mean": mean, "std": std,
+                         "std / |mean|": std / abs(mean) if mean else float("inf"),
+                         "sign changes": int(np.sum(np.sign(grads[:, j]) != np.sign(mean))),
+                         "mean final KE": float(np.mean(values)), "batch s": seconds})
+            print(f"{name:9s} d KE / d {param:15s} mean {mean:+.4e}  std {std:.3e}  "
+                  f"std/|mean| {rows[-1]['std / |mean|']:.3f}  ({seconds:.1f} s for {args.seeds} seeds)",
+                  flush=True)
+    out = Path(args.out)
+    with atomic_write(out / "gradient_noise.csv") as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| scheme | parameter | mean | std | std / \\|mean\\| | sign changes |",
+             "|---|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['scheme']} | {r['parameter']} | {r['mean']:+.3e} | {r['std']:.2e} | "
+              f"{r['std / |mean|']:.3f} | {r['sign changes']} |" for r in rows]
+    with atomic_write(out / "gradient_noise.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    rng = np.random.default_rng(0)
+    for j, (ax, param) in enumerate(zip(axes, ("Young's modulus E", "Poisson's ratio ν"), strict=True)):
+        for k, name in enumerate(SCHEMES):
+            g = samples[name][:, j]
+            ax.scatter(k + rng.uniform(-0.15, 0.15, len(g)), g / np.sqrt(np.mean(g**2)), s=12)
+            ax.plot([k - 0.25, k + 0.25], [np.mean(g) / np.sqrt(np.mean(g**2))] * 2, color="k", lw=2)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(range(len(SCHEMES)), SCHEMES)
+        ax.set(title=f"d KE(T) / d {param}", ylabel="gradient / RMS over samplings (bar: mean)")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"colliding disks, {args.seeds} jittered samplings, {args.steps} steps")
+    fig.tight_layout()
+    with atomic_write(out / "gradient_noise.png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    print(f"wrote {out}/gradient_noise.md, .csv and .png")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
