@@ -227,7 +227,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"jaxapic: error: {err}", file=sys.stderr)
         return 2
     except NonFiniteError as err:
-        print(f"jaxapic: run failed: {err}; no output written", file=sys.stderr)
+        if args.command == "grad":
+            print(f"jaxapic: gradient failed: {err}", file=sys.stderr)
+        else:
+            print(f"jaxapic: run failed: {err}; no output written", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("jaxapic: interrupted", file=sys.stderr)

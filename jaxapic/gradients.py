@@ -175,7 +175,8 @@ def _set_leaf(tree, where: Callable, value):
 
 def locate_non_finite(fn: Callable, *args) -> str:
     """Where a NaN first arises in evaluating `fn(*args)` (its gradient, say), found by re-running it
-    with ``jax_debug_nans``: the innermost jaxapic source line, or the error's first line."""
+    with ``jax_debug_nans``: the primitive that produced it and, when JAX's traceback reaches
+    one, the innermost jaxapic source line."""
     import traceback
 
     previous = jax.config.jax_debug_nans
@@ -183,11 +184,13 @@ def locate_non_finite(fn: Callable, *args) -> str:
     try:
         jax.block_until_ready(fn(*args))
     except FloatingPointError as err:
-        frames = [f for f in traceback.extract_tb(err.__traceback__) if "/jaxapic/" in f.filename]
-        where = frames[-1] if frames else None
-        if where is not None:
-            return f"{where.filename.split('/jaxapic/')[-1]}:{where.lineno} in {where.name}: {where.line}"
-        return str(err).splitlines()[0]
+        frames = [f for f in traceback.extract_tb(err.__traceback__)
+                  if "/jaxapic/" in f.filename and f.name != "locate_non_finite"]
+        where = str(err).splitlines()[0]
+        if frames:
+            f = frames[-1]
+            where += f" ({f.filename.split('/jaxapic/')[-1]}:{f.lineno} in {f.name})"
+        return where
     finally:
         jax.config.update("jax_debug_nans", previous)
     return "no NaN on re-running with jax_debug_nans (an inf, or a non-deterministic NaN)"
@@ -261,15 +264,16 @@ def gradient(exp: Experiment, objective: str, wrt: list[str], component=None, ta
     else:
         value_and_grad = jax.jit(lambda v: (f(v), jax.jacfwd(f)(v)))
     value, grads = value_and_grad(values)
+    name = getattr(objective, "__name__", objective)
     if not np.isfinite(float(value)):
-        raise NonFiniteError(f"{objective} is not finite ({float(value)}); run the config with jaxapic run "
+        raise NonFiniteError(f"{name} is not finite ({float(value)}); run the config with jaxapic run "
                              "to see the step where it went")
     for key, g in grads.items():
         if not np.all(np.isfinite(np.asarray(g))):
             where = locate_non_finite(jax.grad(f), values)
-            raise NonFiniteError(f"d {objective} / d {key} is not finite ({_plain(g)}); the first NaN "
-                                 f"arises at {where}")
-    result = GradientResult(objective, float(value), {k: _plain(g) for k, g in grads.items()})
+            raise NonFiniteError(f"d {name} / d {key} is not finite ({_plain(g)}); the forward value is "
+                                 f"finite ({float(value):.6g}); jax_debug_nans: {where}")
+    result = GradientResult(name, float(value), {k: _plain(g) for k, g in grads.items()})
     if check:
         fd = central_differences(jax.jit(objective_function(exp, wrt, objective, component, target)), values)
         result.finite_difference = {k: _plain(v) for k, v in fd.items()}

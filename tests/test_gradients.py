@@ -263,3 +263,18 @@ def test_optimized_initial_velocity_is_the_ballistic_answer(tmp_path):
 def test_gradient_noise_runs(tmp_path):
     rows = _experiment("gradient_noise")["main"](["--out", str(tmp_path), "--seeds", "3", "--steps", "20"])
     assert len(rows) == 10 and all(np.isfinite(r["mean"]) for r in rows)
+
+
+def test_a_non_finite_gradient_is_reported_with_where_it_arose():
+    """sqrt of a quantity that is exactly 0 has an infinite derivative; times a zero tangent that is
+    NaN. The error names the objective's key and a source line, it is not zeroed."""
+    from jaxapic.simulate import NonFiniteError
+
+    exp = disks("time.steps=3")
+
+    def degenerate(last, diagnostics):
+        return jnp.sqrt(diagnostics["kinetic_energy"] - diagnostics["kinetic_energy"])
+
+    with pytest.raises(NonFiniteError, match=r"d degenerate / d physics.youngs_modulus is not finite .*"
+                                             r"jax_debug_nans: invalid value \(nan\) encountered in"):
+        gradient(exp, degenerate, ["physics.youngs_modulus"])
