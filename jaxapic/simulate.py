@@ -1,11 +1,12 @@
-"""The time loop: runs compiled as one ``lax.scan`` per frame interval, recording diagnostics every
-step and particle frames every ``save_every`` steps (and at the last step).
+"""The time loop: ``diffrax.diffeqsolve`` with `StepSolver`, whose step is jaxapic's step, compiled
+once per frame interval, recording diagnostics every step and particle frames every
+``save_every`` steps (and at the last step).
 
-`advance_core` is the loop body shared by single runs and vmapped sweeps; `run_segments` drives it
-frame by frame from the host, which is where progress is shown, checkpoints are written
-(``jaxapic run --out``) and a NaN stops the run early. `simulate` collects a whole run in memory, and
-`simulate_round_trips` is the Delta t = 0 special case (no material, no walls), the pure-transfer
-experiment of Jiang et al. 2015, Sec. 7.
+`solve` is the loop, shared by single runs, vmapped sweeps and gradients (``jaxapic.gradients``,
+over a whole run); `run_segments` drives it frame by frame from the host, which is where progress
+is shown, checkpoints are written (``jaxapic run --out``) and a NaN stops the run early.
+`simulate` collects a whole run in memory, and `simulate_round_trips` is the Delta t = 0 special
+case (no material, no walls), the pure-transfer experiment of Jiang et al. 2015, Sec. 7.
 """
 
 from __future__ import annotations
@@ -96,11 +97,12 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
 class StepSolver(diffrax.AbstractSolver):
     """A diffrax solver whose step is one jaxapic step (``step.make_step``).
 
-    Solver time counts steps: ``diffeqsolve(..., t0=k, t1=k + n, dt0=1)`` with `ConstantStepSize`
-    takes n steps; the physical Delta t and the `Params` travel in ``args = (params, dt)``, so
-    they are differentiable like any other input. diffrax promotes integer leaves of the state to
-    the time dtype (the particles' float dtype); `step` casts its result back to the dtypes it was
-    given, and `solve` restores the caller's dtypes at the end.
+    Solver time counts steps: ``diffeqsolve(..., t0=0, t1=n, dt0=1)`` with `ConstantStepSize`
+    takes n steps (exactly: small integers are exact in floating point); the physical Delta t and
+    the `Params` travel in ``args = (params, dt)``, so they are differentiable like any other
+    input. diffrax promotes integer leaves of the state to the time dtype (the particles' float
+    dtype); `step` casts its result back to the dtypes it was given, and `solve` restores the
+    caller's dtypes at the end.
     """
 
     step_fn: Callable = eqx.field(static=True)

@@ -21,8 +21,7 @@ def test_loop_overhead_runs(capsys):
 
 def test_gradient_cost_runs(capsys):
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](
-        ["--config", "configs/colliding_disks.toml", "--steps", "4", "--checkpoints", "2", "--repeats", "1",
-         "--set", "grid.shape=[32,32]", "--set", "grid.dx=0.03125", "--set", "scene.center_a=[0.34,0.5]",
-         "--set", "scene.center_b=[0.66,0.5]", "--set", "scene.radius=0.14"])
+        ["--config", "configs/box.toml", "--steps", "4", "--checkpoints", "2", "--repeats", "1",
+         "--set", "grid.shape=[16,16]", "--set", "grid.dx=0.0625"])
     assert [r[0] for r in rows] == ["forward", "gradient, checkpoints=4 (all)", "gradient, checkpoints=2"]
     assert "memory MB" in capsys.readouterr().out

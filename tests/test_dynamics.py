@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import equinox as eqx
 import h5py
 import jax
@@ -254,14 +256,12 @@ def test_auto_dt_follows_the_cfl_number():
     assert exp.dt == pytest.approx(0.4 * exp.grid.dx / (c + 0.5))
 
 
-def test_every_config_runs_a_few_steps(tmp_path):
-    from pathlib import Path
-
-    for path in sorted(Path("configs").glob("*.toml")):
-        exp = build(load_config(path, ["time.steps=3"]))
-        run = exp.run()
-        assert run.diagnostics["mass"].shape == (4,), path
-        assert all(np.all(np.isfinite(v)) for v in run.diagnostics.values()), path
+@pytest.mark.parametrize("path", sorted(Path("configs").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_config_runs_a_few_steps(path):
+    exp = build(load_config(path, ["time.steps=3"]))
+    run = exp.run()
+    assert run.diagnostics["mass"].shape == (4,), path
+    assert all(np.all(np.isfinite(v)) for v in run.diagnostics.values()), path
 
 
 def test_make_particles_defaults_are_at_rest():

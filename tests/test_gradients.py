@@ -35,8 +35,12 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
-@pytest.mark.parametrize("d", [2, 3])
-@pytest.mark.parametrize("name", list(SCHEMES))
+SLOW_3D = ("pic", "flip", "pic_flip", "rpic")  # their 3D check_grads run in make test-all
+CHECK_GRADS = [pytest.param(name, d, marks=[pytest.mark.slow] if d == 3 and name in SLOW_3D else [])
+               for name in SCHEMES for d in (2, 3)]
+
+
+@pytest.mark.parametrize("name, d", CHECK_GRADS)
 def test_check_grads_of_p2g_g2p_and_a_step(name, d):
     """fwd and rev, order 1, float64, against jax.test_util's finite differences."""
     grid, scheme = TINY[d], make_scheme(name, "quadratic")
