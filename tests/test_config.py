@@ -83,3 +83,8 @@ def test_describe_lists_every_key():
     for key in ("scheme.flip_ratio", "grid.dx", "time.save_every", "scene.radius (rotating_disk)",
                 "scene.path (file)"):
         assert f"`{key}`" in text
+
+
+def test_readme_config_table_is_current():
+    """README's table of config keys is `jaxapic config --describe`, as generated."""
+    assert describe() in Path("README.md").read_text()

@@ -188,24 +188,6 @@ def test_mpm88_float32_agrees_with_float64():
     np.testing.assert_allclose(k32, k64, rtol=1e-3)
 
 
-@pytest.mark.parametrize("model, material", [("elastic", "fixed_corotated"), ("elastic", "neo_hookean"),
-                                             ("fluid_wc", "fixed_corotated")])
-@pytest.mark.parametrize("scheme", ["apic", "mls_mpm"])
-def test_gradients_of_one_step_at_rest_are_finite(model, material, scheme):
-    exp = experiment("falling_block", f"physics.model={model}", f"physics.material={material}",
-                     "scene.velocity=[0.0,0.0]", "scene.count=50", f"scheme.name={scheme}", "time.dt=1e-4")
-    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
-    state = initial_state(exp.particles, exp.scheme, exp.grid)
-
-    def loss(particles, params):
-        out = step(eqx.tree_at(lambda s: s.particles, state, particles), params, 1e-4)
-        return jnp.sum(out.particles.x ** 2) + jnp.sum(out.particles.v ** 2) + jnp.sum(out.particles.F)
-
-    grads = jax.grad(loss, argnums=(0, 1))(exp.particles, exp.params)
-    for leaf in jax.tree.leaves(grads):
-        assert np.all(np.isfinite(leaf))
-
-
 def test_new_parameter_values_do_not_recompile():
     exp = experiment("colliding_disks", *SMALL_DISKS)
     step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)

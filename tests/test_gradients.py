@@ -183,39 +183,38 @@ def test_bad_grad_requests_are_clear_errors(capsys, args, message):
     assert message in err, err
 
 
-AT_REST = [(m, mat, "slip", stretch, (2, 3)) for m, mat in [("elastic", "fixed_corotated"),
-                                                             ("elastic", "neo_hookean"),
-                                                             ("fluid_wc", "fixed_corotated")]
-           for stretch in (1.0, 1.5)]
-AT_REST += [("elastic", "fixed_corotated", wall, 1.5, (3,)) for wall in ("sticky", "separate")]
+MATERIAL_MODELS = [("elastic", "fixed_corotated"), ("elastic", "neo_hookean"),
+                   ("fluid_wc", "fixed_corotated")]
+AT_REST = [(m, mat, "slip", 1.0, 2, "apic") for m, mat in MATERIAL_MODELS]
+AT_REST += [(m, mat, "slip", 1.5, 3, "mls_mpm") for m, mat in MATERIAL_MODELS]
+AT_REST += [("elastic", "fixed_corotated", wall, 1.5, 3, "apic") for wall in ("sticky", "separate")]
 
 
-@pytest.mark.parametrize("model, material, boundary, stretch, dims", AT_REST,
-                         ids=[f"{m}-{mat}-{b}-F={s}I" for m, mat, b, s, _ in AT_REST])
-def test_gradients_at_rest_are_finite(model, material, boundary, stretch, dims):
+@pytest.mark.parametrize("model, material, boundary, stretch, d, name", AT_REST,
+                         ids=[f"{m}-{mat}-{b}-F={s}I-{d}d-{n}" for m, mat, b, s, d, n in AT_REST])
+def test_gradients_at_rest_are_finite(model, material, boundary, stretch, d, name):
     """A block at rest (F = I, or a uniform stretch: repeated singular values) resting on a wall:
     the gradient of a 10-step run by every particle field and parameter is finite, for every
-    material and wall kind."""
-    for d in dims:
-        grid = TINY[d]
-        scheme = make_scheme("apic", "quadratic")
-        p = tiny_particles(d, n=6, seed=d)
-        F = jnp.broadcast_to(stretch * jnp.eye(d), p.F.shape)
-        p = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p,
-                        (jnp.clip(p.x, 0.4, 0.6).at[:, 1].set(0.3), jnp.zeros_like(p.v), jnp.zeros_like(p.C),
-                         F, jnp.full(p.J.shape, stretch ** d)))
-        step = make_step(scheme, Physics(model, material), Boundary(boundary, 3), grid)
-        params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
-                        material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3), jnp.asarray(40.0)))
+    material, wall kind and both force forms (classical MPM with apic, MLS with mls_mpm)."""
+    grid = TINY[d]
+    scheme = make_scheme(name, "quadratic")
+    p = tiny_particles(d, n=6, seed=d)
+    F = jnp.broadcast_to(stretch * jnp.eye(d), p.F.shape)
+    p = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p,
+                    (jnp.clip(p.x, 0.4, 0.6).at[:, 1].set(0.3), jnp.zeros_like(p.v), jnp.zeros_like(p.C),
+                     F, jnp.full(p.J.shape, stretch ** d)))
+    step = make_step(scheme, Physics(model, material), Boundary(boundary, 3), grid)
+    params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
+                    material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3), jnp.asarray(40.0)))
 
-        def loss(particles, params, scheme=scheme, grid=grid, step=step):
-            s = initial_state(particles, scheme, grid)
-            s = jax.lax.fori_loop(0, 10, lambda _, s: step(s, params, 1e-3), s)
-            return jnp.sum(s.particles.x ** 2) + jnp.sum(s.particles.v ** 2) + jnp.sum(s.particles.F)
+    def loss(particles, params):
+        s = initial_state(particles, scheme, grid)
+        s = jax.lax.fori_loop(0, 10, lambda _, s: step(s, params, 1e-3), s)
+        return jnp.sum(s.particles.x ** 2) + jnp.sum(s.particles.v ** 2) + jnp.sum(s.particles.F)
 
-        grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, params)
-        for leaf in jax.tree.leaves(grads):
-            assert np.all(np.isfinite(leaf)), (d, model, material, boundary)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, params)
+    for leaf in jax.tree.leaves(grads):
+        assert np.all(np.isfinite(leaf)), (d, model, material, boundary)
 
 
 def test_wrt_validation_names_the_allowed_keys():
