@@ -45,7 +45,7 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
     from .config import load_config, parse_config, to_toml
     from .experiment import build
     from .io import RunWriter, read_run, restore_state, state_arrays, write_xdmf
-    from .simulate import run_segments
+    from .simulate import frame_arrays, run_segments
 
     if resume is not None:
         given = [name for name, v in (("CONFIG", config_path), ("--set", overrides), ("--init", init),
@@ -78,12 +78,10 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
         + (f"; resuming {path} at step {start}" if resume is not None else ""))
 
     def write_segment(state, obs, first_step):
-        rows = {"time": (first_step + np.arange(len(obs["mass"]))) * exp.dt,
-                "step": first_step + np.arange(len(obs["mass"]))}
-        p = state.particles
-        writer.append({**rows, **obs}, {"step": [int(state.step)], "time": [int(state.step) * exp.dt],
-                                        "x": np.asarray(p.x)[None], "v": np.asarray(p.v)[None],
-                                        "C": np.asarray(p.C)[None]})
+        steps = first_step + np.arange(len(obs["mass"]))
+        frame = {k: v[None] for k, v in frame_arrays(state).items()}
+        writer.append({"time": steps * exp.dt, "step": steps, **obs},
+                      {"step": steps[-1:], "time": steps[-1:] * exp.dt, **frame})
         writer.checkpoint(state_arrays(state))
 
     begin = time.perf_counter()

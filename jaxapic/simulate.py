@@ -186,7 +186,8 @@ def _observe(state, params, dt, scheme, physics, grid, batched):
     return jax.vmap(look)(state, params, dt) if batched else look(state, params, dt)
 
 
-def _frame(state: State) -> dict:
+def frame_arrays(state: State) -> dict:
+    """Host copies of what a frame records: x, v, C (with a leading batch axis when batched)."""
     p = state.particles
     return {"x": np.asarray(p.x), "v": np.asarray(p.v), "C": np.asarray(p.C)}
 
@@ -243,7 +244,7 @@ class RunCollector:
         self.obs, self.frames = [], []
 
     def __call__(self, state, obs, first_step):
-        self.add(obs, _frame(state))
+        self.add(obs, frame_arrays(state))
 
     def add(self, obs: dict, frame: dict):
         self.obs.append(obs)
@@ -266,7 +267,7 @@ class BatchCollector:
         self.runs = [RunCollector() for _ in range(n)]
 
     def __call__(self, state, obs, first_step):
-        frame = _frame(state)
+        frame = frame_arrays(state)
         for i, run in enumerate(self.runs):
             run.add({k: v[i] for k, v in obs.items()}, {k: v[i] for k, v in frame.items()})
 

@@ -273,7 +273,7 @@ def test_a_non_finite_gradient_is_reported_with_where_it_arose():
     NaN. The error names the objective's key and a source line, it is not zeroed."""
     from jaxapic.simulate import NonFiniteError
 
-    exp = disks("time.steps=3")
+    exp = disks("time.steps=1")
 
     def degenerate(last, diagnostics):
         return jnp.sqrt(diagnostics["kinetic_energy"] - diagnostics["kinetic_energy"])

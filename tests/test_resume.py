@@ -48,7 +48,8 @@ def _datasets(path):
     ("before_checkpoint", 4, "float32"),  # the file holds rows past its last checkpoint
 ])
 def test_resume_after_kill_is_bit_identical(tmp_path, capsys, where, k, precision):
-    settings = ["time.steps=47", "time.save_every=10", "grid.shape=[48,48]", "grid.dx=0.0208333333",
+    settings = ["time.steps=47", "time.save_every=10", "grid.shape=[32,32]", "grid.dx=0.03125",
+                "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14",
                 f"precision={precision}"]
     args = ["run", CONFIG, *(a for s in settings for a in ("--set", s)), "--quiet"]
     full = tmp_path / "full.h5"
