@@ -20,7 +20,6 @@ Writes conservation.md, conservation.csv and conservation.png
 from __future__ import annotations
 
 import argparse
-import csv
 import time
 from pathlib import Path
 
@@ -38,7 +37,7 @@ from jaxapic import KERNELS, SCHEMES  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.diagnostics import momentum_scales  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
 
 TRIPS = 100
 # The scenes, as --set overrides of the default config, per dimension.
@@ -122,10 +121,7 @@ def main(argv=None):
                         curves[name] = diag
     elapsed = time.perf_counter() - start
 
-    with atomic_write(out / "conservation.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "conservation.csv", rows)
 
     lines = [f"Relative change after {TRIPS} round trips (ΔL angular momentum, ΔE energy):", "",
              *summary_table(rows, dims), "", "All quantities, after 1 and after 100 round trips:", "",
@@ -151,8 +147,7 @@ def main(argv=None):
     axes[0].legend()
     fig.suptitle("2D rotating disk, quadratic kernel: P2G → G2P round trips (flip, rpic, apic stay at 1)")
     fig.tight_layout()
-    with atomic_write(out / "conservation.png") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
+    save_figure(fig, out / "conservation.png", dpi=120)
 
     print(f"{len(rows) // 2} runs of {TRIPS} round trips in {elapsed:.0f} s")
     for name in ("conservation.md", "conservation.csv", "conservation.png"):

@@ -16,7 +16,6 @@ and accumulates this sub-grid noise. Writes flip_ratio.png, flip_ratio.csv and t
 from __future__ import annotations
 
 import argparse
-import csv
 
 import jax
 
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from jaxapic import make_particles, make_scheme  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
-from jaxapic.io import atomic_write, read_run  # noqa: E402
+from jaxapic.io import read_run, save_figure, write_csv  # noqa: E402
 from jaxapic.sweep import run_sweep  # noqa: E402
 
 CONFIG = "configs/colliding_disks.toml"
@@ -69,10 +68,7 @@ def main(argv=None):
         table.append({"flip_ratio": float(row["scheme.flip_ratio"]),
                       "final/initial energy": row["final/initial energy"],
                       "velocity noise": noise(out / f"{row['run']}.h5", grid)})
-    with atomic_write(out / "flip_ratio.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(table[0]))
-        writer.writeheader()
-        writer.writerows(table)
+    write_csv(out / "flip_ratio.csv", table)
     fig, ax = plt.subplots(figsize=(6, 4.2))
     a = [r["flip_ratio"] for r in table]
     ax.plot(a, [r["final/initial energy"] for r in table], "o-", label="E_T / E_0")
@@ -85,8 +81,7 @@ def main(argv=None):
     ax.set_title("colliding disks, pic_flip: energy vs noise")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    with atomic_write(out / "flip_ratio.png") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
+    save_figure(fig, out / "flip_ratio.png", dpi=120)
     for r in table:
         print(f"a = {r['flip_ratio']:.4f}  E_T/E_0 = {r['final/initial energy']:.4f}  "
               f"noise = {r['velocity noise']:.3e}")

@@ -15,7 +15,6 @@ gradient_noise.png (every sample and the mean, divided by its scheme's RMS gradi
 from __future__ import annotations
 
 import argparse
-import csv
 import time
 from pathlib import Path
 
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.gradients import run_objective  # noqa: E402
-from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "apic", "mls_mpm")
 SETTINGS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
@@ -82,10 +81,7 @@ def main(argv=None):
                   f"std/|mean| {rows[-1]['std / |mean|']:.3f}  ({seconds:.1f} s for {args.seeds} seeds)",
                   flush=True)
     out = Path(args.out)
-    with atomic_write(out / "gradient_noise.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "gradient_noise.csv", rows)
     lines = ["| scheme | parameter | mean | std | std / \\|mean\\| | sign changes |",
              "|---|---|---:|---:|---:|---:|"]
     lines += [f"| {r['scheme']} | {r['parameter']} | {r['mean']:+.3e} | {r['std']:.2e} | "
@@ -105,9 +101,7 @@ def main(argv=None):
         ax.grid(alpha=0.3)
     fig.suptitle(f"colliding disks, {args.seeds} jittered samplings, {args.steps} steps")
     fig.tight_layout()
-    with atomic_write(out / "gradient_noise.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / "gradient_noise.png")
     print(f"wrote {out}/gradient_noise.md, .csv and .png")
     return rows
 

@@ -14,7 +14,6 @@ per iteration) and .csv.
 from __future__ import annotations
 
 import argparse
-import csv
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ import numpy as np  # noqa: E402
 
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.io import save_figure, write_csv  # noqa: E402
 from jaxapic.optimize import adam  # noqa: E402
 from jaxapic.simulate import solve  # noqa: E402
 
@@ -90,10 +89,7 @@ def main(argv=None):
     adam(lambda t: value_and_grad(t, target), jnp.log(0.5 * E_true), args.lr, args.iterations, record)
     seconds = time.perf_counter() - start
     out = Path(args.out)
-    with atomic_write(out / "inverse_youngs_modulus.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
+    write_csv(out / "inverse_youngs_modulus.csv", history)
     fig, (ax_loss, ax_E) = plt.subplots(1, 2, figsize=(10, 3.6))
     it = [h["iteration"] for h in history]
     ax_loss.semilogy(it, [h["loss"] for h in history])
@@ -106,9 +102,7 @@ def main(argv=None):
         ax.grid(alpha=0.3)
     fig.suptitle(f"vibrating bar, {exp.particles.num} particles, {steps} steps of dt = {exp.dt:.3g}")
     fig.tight_layout()
-    with atomic_write(out / "inverse_youngs_modulus.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / "inverse_youngs_modulus.png")
     last = history[-1]
     print(f"E = {last['E']:.2f} (true {E_true:g}, error {last['relative error']:.3%}) after "
           f"{last['iteration']} iterations, {seconds:.1f} s; wrote {out}/inverse_youngs_modulus.png and .csv")

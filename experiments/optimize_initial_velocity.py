@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.gradients import objective_function  # noqa: E402
-from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.io import save_figure  # noqa: E402
 
 SETTINGS = ["grid.shape=[48,48]", "grid.dx=0.020833333333333332", "physics.model=elastic",
             "physics.youngs_modulus=2000", "physics.poisson_ratio=0.3", "physics.gravity=[0,-9.8]",
@@ -100,9 +100,7 @@ def main(argv=None):
         ax.grid(alpha=0.3)
     fig.tight_layout()
     out = Path(args.out)
-    with atomic_write(out / "optimize_initial_velocity.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / "optimize_initial_velocity.png")
     print(f"wrote {out / 'optimize_initial_velocity.png'}")
     return {"velocity": np.asarray(v), "analytic": analytic, "distance": history[-1][2]}
 

@@ -14,7 +14,6 @@ time.
 from __future__ import annotations
 
 import argparse
-import csv
 import tomllib
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from jaxapic import SCHEMES  # noqa: E402
 from jaxapic.diagnostics import total_energy  # noqa: E402
-from jaxapic.io import atomic_write, read_run  # noqa: E402
+from jaxapic.io import atomic_write, read_run, save_figure, write_csv  # noqa: E402
 from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCENES = {
@@ -81,14 +80,9 @@ def main(argv=None):
         axes[0].legend()
         fig.suptitle(f"{scene}: {Path(path).name}")
         fig.tight_layout()
-        with atomic_write(out / f"{scene}.png") as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
+        save_figure(fig, out / f"{scene}.png")
 
-    with atomic_write(out / "scheme_comparison.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "scheme_comparison.csv", rows)
     lines = ["| scene | scheme | steps | E_T / E_0 | ΔL | clamped | max CFL | wall s |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:

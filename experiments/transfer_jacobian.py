@@ -14,7 +14,6 @@ Writes transfer_jacobian.png (|eigenvalue| against mode, sorted) and transfer_ja
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 
 import jax
@@ -30,7 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, sample_ball  # noqa: E402
-from jaxapic.io import atomic_write  # noqa: E402
+from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 
@@ -75,10 +74,7 @@ def main(argv=None):
               f"(velocity block {rows[-1]['kept, velocity block']} of {n * d}), "
               f"trace/dim {rows[-1]['trace / dimension']:.3f}", flush=True)
     out = Path(args.out)
-    with atomic_write(out / "transfer_jacobian.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "transfer_jacobian.csv", rows)
     lines = ["| scheme | dim (v, C) | modes kept | of velocity block | trace / dim |",
              "|---|---:|---:|---:|---:|"]
     lines += [f"| {r['scheme']} | {r['dimension']} | {r['kept (|λ| > 0.999)']} | "
@@ -95,9 +91,7 @@ def main(argv=None):
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    with atomic_write(out / "transfer_jacobian.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / "transfer_jacobian.png")
     print(f"wrote {out}/transfer_jacobian.png, .md and .csv")
     return rows
 

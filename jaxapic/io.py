@@ -45,6 +45,28 @@ def atomic_write(path: str | os.PathLike):
         tmp.unlink(missing_ok=True)
 
 
+def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
+    """Rows of dicts (the first row's keys are the header) as a CSV file, written atomically."""
+    import csv
+
+    with atomic_write(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return Path(path)
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Save a matplotlib figure atomically (format from the suffix) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
 def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Particles:
     """Read and validate an initial-state file for a grid of dimension `ndim`.
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write, read_run
+from .io import atomic_write, read_run, save_figure
 from .options import ConfigError
 
 
@@ -58,11 +58,7 @@ def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
     ax_total.legend(fontsize=8)
     ax_parts.legend(fontsize=8)
     fig.tight_layout()
-    out = Path(out)
-    with atomic_write(out) as tmp:
-        fig.savefig(tmp, dpi=110, format=out.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:

@@ -12,7 +12,6 @@ of them (``jax.sharding``), padded to a multiple of the device count.
 
 from __future__ import annotations
 
-import csv
 import itertools
 import time
 from collections.abc import Callable
@@ -27,7 +26,7 @@ from . import __version__
 from .config import load_config, parse_override, to_toml
 from .diagnostics import momentum_scales, total_energy
 from .experiment import Experiment, build
-from .io import atomic_write, write_run
+from .io import save_figure, write_csv, write_run
 from .options import ConfigError
 from .simulate import BatchCollector, first_non_finite, run_segments
 
@@ -172,10 +171,7 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
                       __version__, state=run.state)
         name = runs[indices[0]][1].scheme.name
         log(f"  batch of {len(indices)} ({name}): {seconds:.2f} s, compile included")
-    with atomic_write(out / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "summary.csv", rows)
     _plot_summary(rows, curves, out / "summary.png")
     written = sum(not row["non-finite"] for row in rows)
     log(f"wrote {written} runs to {out}/run_*.h5, {out / 'summary.csv'} and {out / 'summary.png'}")
@@ -207,6 +203,4 @@ def _plot_summary(rows, curves, path: Path):
         ax.grid(alpha=0.3)
     fig.legend(loc="center right", fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0, 0.74, 1))
-    with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
