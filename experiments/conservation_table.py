@@ -37,7 +37,7 @@ from jaxapic import KERNELS, SCHEMES  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.diagnostics import momentum_scales  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
+from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 
 TRIPS = 100
 # The scenes, as --set overrides of the default config, per dimension.
@@ -88,13 +88,10 @@ def summary_table(rows: list[dict], dims) -> list[str]:
     cols = [(d, scene, c) for d in dims for scene in SCENES[d]
             for c in (("angular momentum", "energy") if scene.startswith("rotating") else ("energy",))]
     head = [f"{d}D {scene}: {'ΔL' if c == 'angular momentum' else 'ΔE'}" for d, scene, c in cols]
-    lines = ["| scheme | kernel | " + " | ".join(head) + " |", "|---|---|" + "---:|" * len(cols)]
     final = {(r["dim"], r["scene"], r["scheme"], r["kernel"]): r for r in rows if r["trips"] == TRIPS}
-    for name in (s for s in SCHEMES if s != "mls_mpm"):
-        for kernel in KERNELS:
-            cells = [fmt(final[d, scene, name, kernel][c], c == "energy") for d, scene, c in cols]
-            lines.append(f"| {name} | {kernel} | " + " | ".join(cells) + " |")
-    return lines
+    body = [[name, kernel, *(fmt(final[d, scene, name, kernel][c], c == "energy") for d, scene, c in cols)]
+            for name in SCHEMES if name != "mls_mpm" for kernel in KERNELS]
+    return markdown_table(["scheme", "kernel", *head], body, left=2)
 
 
 def main(argv=None):
@@ -125,13 +122,10 @@ def main(argv=None):
 
     lines = [f"Relative change after {TRIPS} round trips (ΔL angular momentum, ΔE energy):", "",
              *summary_table(rows, dims), "", "All quantities, after 1 and after 100 round trips:", "",
-             "| dim | scene | scheme | kernel | trips | " + " | ".join(COLUMNS) + " |",
-             "|---|---|---|---|---:|" + "---:|" * len(COLUMNS)]
-    for r in rows:
-        lines.append(f"| {r['dim']}D | {r['scene']} | {r['scheme']} | {r['kernel']} | {r['trips']} | "
-                     + " | ".join(fmt(r[c], c == "energy") for c in COLUMNS) + " |")
-    with atomic_write(out / "conservation.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+             *markdown_table(["dim", "scene", "scheme", "kernel", "trips", *COLUMNS],
+                             [[f"{r['dim']}D", r["scene"], r["scheme"], r["kernel"], r["trips"],
+                               *(fmt(r[c], c == "energy") for c in COLUMNS)] for r in rows], left=4)]
+    write_text(out / "conservation.md", lines)
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     styles = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}

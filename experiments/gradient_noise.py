@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.gradients import run_objective  # noqa: E402
-from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
+from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "apic", "mls_mpm")
 SETTINGS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
@@ -82,12 +82,10 @@ def main(argv=None):
                   flush=True)
     out = Path(args.out)
     write_csv(out / "gradient_noise.csv", rows)
-    lines = ["| scheme | parameter | mean | std | std / \\|mean\\| | sign changes |",
-             "|---|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['scheme']} | {r['parameter']} | {r['mean']:+.3e} | {r['std']:.2e} | "
-              f"{r['std / |mean|']:.3f} | {r['sign changes']} |" for r in rows]
-    with atomic_write(out / "gradient_noise.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_text(out / "gradient_noise.md", markdown_table(
+        ["scheme", "parameter", "mean", "std", "std / \\|mean\\|", "sign changes"],
+        [[r["scheme"], r["parameter"], f"{r['mean']:+.3e}", f"{r['std']:.2e}", f"{r['std / |mean|']:.3f}",
+          r["sign changes"]] for r in rows], left=2))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     rng = np.random.default_rng(0)
     for j, (ax, param) in enumerate(zip(axes, ("Young's modulus E", "Poisson's ratio ν"), strict=True)):

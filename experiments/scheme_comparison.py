@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from jaxapic import SCHEMES  # noqa: E402
 from jaxapic.diagnostics import total_energy  # noqa: E402
-from jaxapic.io import atomic_write, read_run, save_figure, write_csv  # noqa: E402
+from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
 from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCENES = {
@@ -83,14 +83,11 @@ def main(argv=None):
         save_figure(fig, out / f"{scene}.png")
 
     write_csv(out / "scheme_comparison.csv", rows)
-    lines = ["| scene | scheme | steps | E_T / E_0 | ΔL | clamped | max CFL | wall s |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for r in rows:
-        lines.append(f"| {r['scene']} | {r['scheme']} | {r['steps']} | {r['final/initial energy']:.4f} | "
-                     f"{r['angular momentum drift']:.1e} | {r['out of domain']} | {r['max cfl']:.3f} | "
-                     f"{r['wall s']:.1f} |")
-    with atomic_write(out / "scheme_comparison.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_text(out / "scheme_comparison.md", markdown_table(
+        ["scene", "scheme", "steps", "E_T / E_0", "ΔL", "clamped", "max CFL", "wall s"],
+        [[r["scene"], r["scheme"], r["steps"], f"{r['final/initial energy']:.4f}",
+          f"{r['angular momentum drift']:.1e}", r["out of domain"], f"{r['max cfl']:.3f}",
+          f"{r['wall s']:.1f}"] for r in rows], left=2))
     print(f"wrote {len(rows)} runs ({out}/<scene>/run_*.h5, with summary.csv and summary.png), "
           f"figures {out}/<scene>.png, "
           f"table {out / 'scheme_comparison.md'} and {out / 'scheme_comparison.csv'}")

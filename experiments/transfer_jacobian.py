@@ -29,7 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, sample_ball  # noqa: E402
-from jaxapic.io import atomic_write, save_figure, write_csv  # noqa: E402
+from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 
@@ -75,12 +75,10 @@ def main(argv=None):
               f"trace/dim {rows[-1]['trace / dimension']:.3f}", flush=True)
     out = Path(args.out)
     write_csv(out / "transfer_jacobian.csv", rows)
-    lines = ["| scheme | dim (v, C) | modes kept | of velocity block | trace / dim |",
-             "|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['scheme']} | {r['dimension']} | {r['kept (|λ| > 0.999)']} | "
-              f"{r['kept, velocity block']} | {r['trace / dimension']:.3f} |" for r in rows]
-    with atomic_write(out / "transfer_jacobian.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_text(out / "transfer_jacobian.md", markdown_table(
+        ["scheme", "dim (v, C)", "modes kept", "of velocity block", "trace / dim"],
+        [[r["scheme"], r["dimension"], r["kept (|λ| > 0.999)"], r["kept, velocity block"],
+          f"{r['trace / dimension']:.3f}"] for r in rows]))
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, eig in spectra.items():
         ax.plot(np.arange(len(eig)) / len(eig), eig, lw=2, label=name)

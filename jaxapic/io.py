@@ -56,6 +56,19 @@ def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
     return Path(path)
 
 
+def markdown_table(header: list[str], rows: list[list], left: int = 1) -> list[str]:
+    """The lines of a Markdown table: the first `left` columns left-aligned, the rest right."""
+    line = lambda cells: f"| {' | '.join(map(str, cells))} |"  # noqa: E731
+    return [line(header), "|" + "---|" * left + "---:|" * (len(header) - left), *map(line, rows)]
+
+
+def write_text(path: str | os.PathLike, lines: list[str]) -> Path:
+    """Lines of text as a file, written atomically."""
+    with atomic_write(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return Path(path)
+
+
 def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     """Save a matplotlib figure atomically (format from the suffix) and close it."""
     import matplotlib.pyplot as plt
