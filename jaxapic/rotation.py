@@ -39,9 +39,13 @@ def skew(omega: Float[Array, "..."], ndim: int) -> Float[Array, "... d d"]:
     )
 
 
-def rotational_inertia(inertia: Float[Array, "... d"]) -> Float[Array, "..."]:
-    """K = tr(D) I - D for a diagonal D given by its diagonal; 2D returns the zz entry (...,),
-    3D the diagonal of K (..., 3)."""
+def rotational_inertia(inertia: Float[Array, "... d d"]) -> Float[Array, "..."]:
+    """K, the normal matrix of the least-squares fit of a rotation omega x d to the velocity
+    components, from ``inertia[..., a, c]`` = D_cc of component a's nodes (rows all equal on a
+    collocated grid, where K = tr(D) I - D). K is diagonal: 2D returns K_zz (...,), 3D the diagonal
+    (..., 3), K_b = sum over a != b of D_cc of component a, c the third axis."""
     if inertia.shape[-1] == 2:
-        return inertia[..., 0] + inertia[..., 1]
-    return jnp.sum(inertia, axis=-1, keepdims=True) - inertia
+        return inertia[..., 0, 1] + inertia[..., 1, 0]
+    D = inertia
+    return jnp.stack([D[..., 1, 2] + D[..., 2, 1], D[..., 0, 2] + D[..., 2, 0],
+                      D[..., 0, 1] + D[..., 1, 0]], -1)

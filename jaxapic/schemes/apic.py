@@ -5,13 +5,17 @@
 
 (for the linear kernel C_p = sum_i v~_i (grad w_ip)^T). Conserves angular momentum and keeps the
 affine modes, so it is stable and nearly non-dissipative.
+
+On the MAC grid row a of C_p is the affine vector c_ap of velocity component a, from that
+component's stencil (Jiang et al. 2015, Sec. 6); with smooth kernels it conserves angular momentum
+(Ding, Shinar & Schroeder 2020).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .base import TransferScheme, gather_from_nodes, interpolate, velocity_gradient
+from .base import TransferScheme
 
 
 @dataclass(frozen=True)
@@ -19,6 +23,5 @@ class APIC(TransferScheme):
     name = "apic"
     affine = "full"
 
-    def g2p_velocity(self, particles, st, before, after, params):
-        v_nodes = gather_from_nodes(after.velocity, st)
-        return interpolate(st, v_nodes), velocity_gradient(st, v_nodes, self.kernel)
+    def g2p_velocity(self, particles, sample, params):
+        return sample.velocity(), sample.velocity_gradient(self.kernel)

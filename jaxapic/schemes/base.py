@@ -9,6 +9,11 @@ same two stages (DESIGN.md Sec. 3):
 ``before`` is the grid right after P2G, ``after`` the grid after the grid update (FLIP needs
 both; the others read ``after`` only). P2G scatters every particle x stencil pair at once into
 flat node indices, one scalar field at a time (mass, then each momentum component).
+
+A scheme's G2P rule (`TransferScheme.g2p_velocity`) reads the grid only through a `GridSample`:
+the interpolated velocity, its change, B_p and the rows of D_p. The collocated grid builds one
+from a single stencil; the staggered MAC grid (``jaxapic.mac``) from one stencil per velocity
+component, so every scheme runs on both grids with the same code.
 """
 
 from __future__ import annotations
@@ -69,11 +74,53 @@ def gradient_of_interpolant(st: Stencil, v_nodes: Float[Array, "n s d"]) -> Floa
     return jnp.einsum("psa,psb->pab", v_nodes, st.grad)
 
 
-def velocity_gradient(st: Stencil, v_nodes: Float[Array, "n s d"], kernel: Kernel):
-    """APIC's C_p = B_p D_p^-1 (quadratic, cubic) or sum_i v_i (grad w_ip)^T (linear), (n, d, d)."""
-    if kernel.inverse_inertia is None:
-        return gradient_of_interpolant(st, v_nodes)
-    return affine_moment(st, v_nodes) / st.inertia[:, None, :]
+class GridSample:
+    """What G2P reads from the grid at the particles, for velocity components that may each live on
+    their own nodes (collocated: one block of d components; MAC: d blocks of one component).
+
+    `blocks` is a list of (stencil, after, before): the stencil of the block's nodes and the node
+    values of its k components gathered there, (n, s, k), after and before the grid update.
+    """
+
+    def __init__(self, blocks):
+        self.blocks = blocks
+
+    @classmethod
+    def collocated(cls, st: Stencil, before: GridState, after: GridState) -> GridSample:
+        return cls([(st, gather_from_nodes(after.velocity, st), gather_from_nodes(before.velocity, st))])
+
+    def _rows(self, f, axis):
+        return jnp.concatenate([f(st, after, before) for st, after, before in self.blocks], axis=axis)
+
+    def velocity(self) -> Float[Array, "n d"]:
+        """sum_i w_ip v~_i, the PIC velocity."""
+        return self._rows(lambda st, after, before: interpolate(st, after), -1)
+
+    def change(self) -> Float[Array, "n d"]:
+        """sum_i w_ip (v~_i - v_i), FLIP's increment."""
+        return self._rows(lambda st, after, before: interpolate(st, after - before), -1)
+
+    def affine_moment(self) -> Float[Array, "n d d"]:
+        """B_p, row a = sum_i w_iap v~_ia d_iap^T over component a's nodes."""
+        return self._rows(lambda st, after, before: affine_moment(st, after), -2)
+
+    def gradient(self) -> Float[Array, "n d d"]:
+        """Row a = sum_i v~_ia (grad w_iap)^T: the gradient of the interpolated field."""
+        return self._rows(lambda st, after, before: gradient_of_interpolant(st, after), -2)
+
+    def inertia(self) -> Float[Array, "n d d"]:
+        """Row a = the diagonal of D_p over component a's nodes."""
+        def rows(st, after, before):
+            n, d = st.inertia.shape
+            return jnp.broadcast_to(st.inertia[:, None, :], (n, after.shape[-1], d))
+
+        return self._rows(rows, -2)
+
+    def velocity_gradient(self, kernel: Kernel) -> Float[Array, "n d d"]:
+        """APIC's C_p = B_p D_p^-1 row by row (quadratic, cubic) or the gradient form (linear)."""
+        if kernel.inverse_inertia is None:
+            return self.gradient()
+        return self.affine_moment() / self.inertia()
 
 
 def safe_divide(num, den):
@@ -134,21 +181,26 @@ class TransferScheme:
         affine momentum m_p C_p (MLS-MPM's stress impulse, see ``physics.forces``)."""
         with jax.named_scope(f"{self.name}_p2g"):
             st = self.stencil(particles, grid) if st is None else st
-            affine = extra_affine_momentum
-            if self.affine != "none":
-                own = particles.mass[:, None, None] * self.project_affine(particles.C)
-                affine = own if affine is None else own + affine
+            affine = self.affine_momentum(particles, extra_affine_momentum)
             return p2g_scatter(st, particles.mass, particles.v, affine, grid)
+
+    def affine_momentum(self, particles: Particles, extra=None) -> Float[Array, "n d d"] | None:
+        """Q_p = m_p C_p (the part this scheme represents) plus `extra`, or None when both are absent."""
+        if self.affine == "none":
+            return extra
+        own = particles.mass[:, None, None] * self.project_affine(particles.C)
+        return own if extra is None else own + extra
 
     def g2p(self, particles: Particles, before: GridState, after: GridState, grid: Grid,
             params: SchemeParams | None = None, *, st: Stencil | None = None) -> Particles:
         """Grid-to-particle transfer: new v and C (positions are advected by the step)."""
         with jax.named_scope(f"{self.name}_g2p"):
             st = self.stencil(particles, grid) if st is None else st
-            v, C = self.g2p_velocity(particles, st, before, after, params or SchemeParams())
+            sample = GridSample.collocated(st, before, after)
+            v, C = self.g2p_velocity(particles, sample, params or SchemeParams())
             return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
 
-    def g2p_velocity(self, particles: Particles, st: Stencil, before: GridState, after: GridState,
-                     params: SchemeParams):
-        """New particle velocity (n, d) and affine matrix (n, d, d); each scheme defines it."""
+    def g2p_velocity(self, particles: Particles, sample: GridSample, params: SchemeParams):
+        """New particle velocity (n, d) and affine matrix (n, d, d) from the grid `sample`; each
+        scheme defines it."""
         raise NotImplementedError

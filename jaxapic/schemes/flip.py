@@ -15,15 +15,13 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from .base import TransferScheme, gather_from_nodes, interpolate
+from .base import GridSample, TransferScheme
 
 
-def blend_velocity(particles, st, before, after, ratio):
-    """The PIC/FLIP blend of ratio a; with a = 1 it is exactly FLIP, with a = 0 exactly PIC."""
-    v_after = gather_from_nodes(after.velocity, st)
-    pic = interpolate(st, v_after)
-    flip = particles.v + interpolate(st, v_after - gather_from_nodes(before.velocity, st))
-    return ratio * flip + (1 - ratio) * pic
+def blend_velocity(v, sample: GridSample, ratio):
+    """The PIC/FLIP blend of ratio a of particle velocities v (n, d); a = 1 is exactly FLIP, a = 0
+    exactly PIC."""
+    return ratio * (v + sample.change()) + (1 - ratio) * sample.velocity()
 
 
 @dataclass(frozen=True)
@@ -31,8 +29,8 @@ class FLIP(TransferScheme):
     name = "flip"
     affine = "none"
 
-    def g2p_velocity(self, particles, st, before, after, params):
-        return blend_velocity(particles, st, before, after, 1.0), jnp.zeros_like(particles.C)
+    def g2p_velocity(self, particles, sample, params):
+        return blend_velocity(particles.v, sample, 1.0), jnp.zeros_like(particles.C)
 
 
 @dataclass(frozen=True)
@@ -40,6 +38,6 @@ class PICFLIP(TransferScheme):
     name = "pic_flip"
     affine = "none"
 
-    def g2p_velocity(self, particles, st, before, after, params):
+    def g2p_velocity(self, particles, sample, params):
         ratio = jnp.asarray(params.flip_ratio, particles.v.dtype)
-        return blend_velocity(particles, st, before, after, ratio), jnp.zeros_like(particles.C)
+        return blend_velocity(particles.v, sample, ratio), jnp.zeros_like(particles.C)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from .base import TransferScheme, gather_from_nodes, interpolate
+from .base import TransferScheme
 
 
 @dataclass(frozen=True)
@@ -20,6 +20,5 @@ class PIC(TransferScheme):
     name = "pic"
     affine = "none"
 
-    def g2p_velocity(self, particles, st, before, after, params):
-        v = interpolate(st, gather_from_nodes(after.velocity, st))
-        return v, jnp.zeros_like(particles.C)
+    def g2p_velocity(self, particles, sample, params):
+        return sample.velocity(), jnp.zeros_like(particles.C)

@@ -5,6 +5,9 @@ velocity omega_p, kept as the skew part of ``Particles.C`` (C_p = [omega_p]_x).
     G2P  v_p = sum_i w_ip v~_i,  L_p = sum_i w_ip d_ip x v~_i,  omega_p = K_p^-1 L_p,
          K_p = tr(D_p) I - D_p
 
+On the MAC grid (one stencil per velocity component) omega_p is the least-squares rigid fit to
+the face velocities, with K_p built from each component's D_p (``rotation.rotational_inertia``).
+
 Conserves angular momentum but still damps the non-rigid affine modes.
 """
 
@@ -13,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..rotation import axial, rotational_inertia, skew
-from .base import TransferScheme, affine_moment, gather_from_nodes, interpolate, safe_divide
+from .base import TransferScheme, safe_divide
 
 
 @dataclass(frozen=True)
@@ -21,9 +24,8 @@ class RPIC(TransferScheme):
     name = "rpic"
     affine = "rigid"
 
-    def g2p_velocity(self, particles, st, before, after, params):
-        v_nodes = gather_from_nodes(after.velocity, st)
+    def g2p_velocity(self, particles, sample, params):
         # K_p is diagonal (tensor-product kernels); it vanishes only where L_p does (the linear
         # kernel on grid lines), and there omega_p = 0.
-        omega = safe_divide(axial(affine_moment(st, v_nodes)), rotational_inertia(st.inertia))
-        return interpolate(st, v_nodes), skew(omega, particles.ndim)
+        omega = safe_divide(axial(sample.affine_moment()), rotational_inertia(sample.inertia()))
+        return sample.velocity(), skew(omega, particles.ndim)
