@@ -20,12 +20,11 @@ from .options import ConfigError, Option, check_option, check_table
 from .physics.boundary import BOUNDARY_KINDS
 from .scenes import SCENES
 from .schemes import SCHEMES, make_scheme
-from .step import ELASTIC_MATERIALS, MODELS
+from .step import ADVECTION, ELASTIC_MATERIALS, MODELS
 
-# Names DESIGN.md reserves for later milestones: asking for them gets a "not yet" message.
-PLANNED = {
-    "physics.model": ("incompressible",),
-}
+# the schemes and walls the incompressible (MAC grid) model runs with
+INCOMPRESSIBLE_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
+INCOMPRESSIBLE_WALLS = ("slip", "none")
 
 TOP_LEVEL = {
     "precision": Option("float64", "str", "dtype of the particle and grid state",
@@ -54,13 +53,21 @@ SECTIONS: dict[str, dict[str, Option]] = {
         "allow_unstable": Option(False, "bool", "run a dt above the CFL limit (CFL number 1) anyway"),
     },
     "physics": {
-        "model": Option("none", "str", "material model", choices=MODELS + PLANNED["physics.model"]),
+        "model": Option("none", "str", "material model; incompressible = MAC grid + pressure projection",
+                        choices=MODELS),
         "material": Option("fixed_corotated", "str", "elastic energy density (model = elastic)",
                            choices=ELASTIC_MATERIALS),
         "youngs_modulus": Option(1e4, "float", "Young's modulus E (elastic)", positive=True, traced=True),
         "poisson_ratio": Option(0.2, "float", "Poisson's ratio nu in (-1, 0.5) (elastic)", traced=True),
         "bulk_modulus": Option(400.0, "float", "bulk modulus K (fluid_wc)", positive=True, traced=True),
         "gravity": Option(None, "vector", "gravitational acceleration; default 0", traced=True),
+        "advection": Option("midpoint", "str", "Runge-Kutta step moving the particles through the "
+                            "divergence-free velocity (incompressible)", choices=tuple(ADVECTION)),
+        "pressure_tolerance": Option(None, "float", "relative residual |r|/|b| the pressure CG must "
+                                     "reach (incompressible); default 1e-8 (float64), 1e-5 (float32)",
+                                     positive=True, maximum=0.1),
+        "pressure_max_iterations": Option(2000, "int", "CG iterations allowed before the run fails "
+                                          "(incompressible)", minimum=1),
     },
     "boundary": {
         "kind": Option("none", "str", "domain-wall condition", choices=BOUNDARY_KINDS),
@@ -106,19 +113,6 @@ class Config:
         return Grid(self.grid.shape, self.grid.dx, self.grid.origin)
 
 
-def _not_yet(key: str, value: str):
-    allowed = [c for c in _option(key).choices if c not in PLANNED[key]]
-    return ConfigError(
-        f'{key} = "{value}": not available yet (a later milestone of jaxapic); allowed now: '
-        + ", ".join(f'"{c}"' for c in allowed)
-    )
-
-
-def _option(key: str) -> Option:
-    section, name = key.split(".")
-    return SECTIONS[section][name]
-
-
 def parse_config(raw: dict) -> Config:
     """Validate a TOML document (as a dict) into a `Config`; raises ConfigError."""
     unknown = sorted(set(raw) - set(TOP_LEVEL) - set(SECTIONS) - {"scene"})
@@ -141,10 +135,15 @@ def parse_config(raw: dict) -> Config:
     values = {"grid": grid_values}
     for section in ("scheme", "time", "physics", "boundary"):
         values[section] = check_table(section, raw.get(section, {}), SECTIONS[section], ndim)
-    for key, planned in PLANNED.items():
-        section, name = key.split(".")
-        if values[section][name] in planned:
-            raise _not_yet(key, values[section][name])
+    if values["physics"]["model"] == "incompressible":
+        name, walls = values["scheme"]["name"], values["boundary"]["kind"]
+        if name not in INCOMPRESSIBLE_SCHEMES:
+            raise ConfigError(f'scheme.name = "{name}" with physics.model = "incompressible": the MAC grid '
+                              "carries no stress; allowed: " + ", ".join(INCOMPRESSIBLE_SCHEMES))
+        if walls not in INCOMPRESSIBLE_WALLS:
+            raise ConfigError(f'boundary.kind = "{walls}" with physics.model = "incompressible": allowed: '
+                              '"slip" (free-slip walls, boundary.thickness solid cells) or "none" (the '
+                              "domain edge is the wall)")
     nu = values["physics"]["poisson_ratio"]
     if not -1 < nu < 0.5:
         raise ConfigError(f"physics.poisson_ratio = {nu!r}: expected a number in (-1, 0.5), open")
@@ -247,9 +246,7 @@ def describe() -> str:
         default = "required" if opt.required else default
         doc = opt.doc
         if opt.choices:
-            later = PLANNED.get(key, ())
-            doc += f" ({', '.join(c for c in opt.choices if c not in later)}"
-            doc += f"; later: {', '.join(later)})" if later else ")"
+            doc += f" ({', '.join(opt.choices)})"
         if opt.traced:
             doc += " *(traced: batched by sweeps, a `grad --wrt` key)*"
         rows.append(f"| `{key}` | `{default}` | {doc} |")

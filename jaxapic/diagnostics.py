@@ -25,12 +25,15 @@ def _wide(a):
     return a.astype(jnp.result_type(float))
 
 
-def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel) -> dict[str, Array]:
+def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel,
+                         inertia: Float[Array, "n d d"] | None = None) -> dict[str, Array]:
     """Totals over particles: mass (), linear_momentum (d,), angular_momentum (2D () / 3D (3,)),
-    kinetic_energy (), affine_kinetic_energy (). D_p comes from `kernel` at the positions."""
-    D = _wide(inertia_diagonal(particles.x, grid, kernel))  # (n, d)
+    kinetic_energy (), affine_kinetic_energy (). D_p comes from `kernel` at the positions on
+    `grid`, or from `inertia`, its diagonal per velocity component (row a; ``MACGrid.inertia_rows``)."""
+    if inertia is None:
+        inertia = inertia_diagonal(particles.x, grid, kernel)[:, None, :]  # the same for every row
     x, v, m, C = (_wide(a) for a in (particles.x, particles.v, particles.mass, particles.C))
-    B = C * D[:, None, :]  # C_p D_p with D_p diagonal
+    B = C * _wide(inertia)  # C_p D_p with D_p diagonal per row
     m_ = m[:, None] if grid.ndim == 3 else m
     return {
         "mass": jnp.sum(m),

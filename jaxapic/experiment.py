@@ -11,18 +11,20 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .config import Config
 from .grid import Grid
+from .mac import MACGrid
 from .options import ConfigError
 from .particles import Particles
 from .physics.boundary import Boundary
 from .physics.materials import MaterialParams
-from .physics.stability import resolve_dt
+from .physics.stability import free_fall_speed, resolve_dt
 from .scenes import build_scene, check_initial_state
 from .schemes import SchemeParams, TransferScheme, make_scheme
 from .simulate import Run, simulate
-from .step import Params, Physics, State, initial_state
+from .step import Params, Physics, State, initial_state, particle_bounds
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,7 @@ class Experiment:
         return dataclasses.replace(self.config, time=dataclasses.replace(self.config.time, dt=self.dt))
 
     def initial_state(self) -> State:
-        return initial_state(self.particles, self.scheme, self.grid)
+        return initial_state(self.particles, self.scheme, self.grid, self.physics)
 
     def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps
@@ -52,10 +54,33 @@ class Experiment:
                         self.dt, steps, self.config.time.save_every, progress=progress)
 
 
+def params_gravity(config: Config) -> tuple:
+    """physics.gravity, zeros when absent."""
+    g = config.physics.gravity
+    return g if g is not None else (0.0,) * len(config.grid.shape)
+
+
+def check_inside_walls(particles: Particles, grid: Grid, scheme: TransferScheme, boundary: Boundary,
+                       source: str) -> None:
+    """Incompressible runs keep the particles inside the wall layer; refuse a scene that starts in it."""
+    thickness = boundary.thickness if boundary.kind == "slip" else 0
+    _, _, lo, hi = particle_bounds(MACGrid(grid), scheme.kernel, thickness)
+    x = np.asarray(particles.x)
+    outside = np.any((x < lo) | (x > hi), axis=-1)
+    if outside.any():
+        raise ConfigError(
+            f"{source}: {int(outside.sum())} of {particles.num} particles start inside the walls or where "
+            f"their {scheme.kernel.name} stencil leaves the MAC grid (first: particle "
+            f"{int(np.argmax(outside))} at {x[np.argmax(outside)].tolist()}); allowed positions: "
+            f"{lo.round(6).tolist()} <= x <= {hi.round(6).tolist()} per axis "
+            f"(boundary.thickness = {thickness})"
+        )
+
+
 def make_params(config: Config, dtype) -> Params:
     """The traced parameters a config sets (gravity, material constants, flip ratio)."""
     ph = config.physics
-    gravity = ph.gravity if ph.gravity is not None else (0.0,) * len(config.grid.shape)
+    gravity = params_gravity(config)
     scalar = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return Params(
         gravity=jnp.asarray(gravity, dtype),
@@ -71,14 +96,21 @@ def build(config: Config) -> Experiment:
                           'jax.config.update("jax_enable_x64", True) first (the jaxapic command does)')
     grid = config.make_grid()
     scheme = make_scheme(config.scheme.name, config.scheme.kernel)
-    physics = Physics(config.physics.model, config.physics.material)
+    ph = config.physics
+    tolerance = ph.pressure_tolerance or (1e-8 if config.precision == "float64" else 1e-5)
+    physics = Physics(ph.model, ph.material, ph.advection, tolerance, ph.pressure_max_iterations)
     boundary = Boundary(config.boundary.kind, config.boundary.thickness)
     particles = build_scene(config.scene.kind, config.scene.params, grid, config.precision, config.seed)
     source = f'scene.kind = "{config.scene.kind}"'
     if config.scene.kind == "file":
         source += f" ({config.scene.params['path']})"
     check_initial_state(particles, grid, scheme.kernel, source)
+    fall_speed = 0.0
+    if physics.model == "incompressible":
+        check_inside_walls(particles, grid, scheme, boundary, source)
+        fall_speed = free_fall_speed(params_gravity(config), grid.upper - grid.lower)
     params = make_params(config, config.precision)
     t = config.time
-    dt = resolve_dt(t.dt, t.cfl, t.allow_unstable, physics.model, params.material, particles, grid.dx)
+    dt = resolve_dt(t.dt, t.cfl, t.allow_unstable, physics.model, params.material, particles, grid.dx,
+                    fall_speed)
     return Experiment(config, grid, scheme, physics, boundary, scheme.prepare(particles), params, dt)

@@ -23,6 +23,7 @@ import numpy as np
 
 from .diagnostics import particle_diagnostics
 from .grid import Grid
+from .mac import MACGrid
 from .particles import Particles
 from .physics.boundary import Boundary
 from .physics.materials import MaterialParams
@@ -31,17 +32,28 @@ from .step import Params, Physics, State, initial_state, make_step
 
 
 class NonFiniteError(RuntimeError):
-    """A run produced NaN or inf; the message names the first step and quantity."""
+    """A run produced NaN or inf (or a pressure solve failed, which poisons the velocity with NaN);
+    the message names the first step and what went bad."""
 
 
-def first_non_finite(diagnostics: dict) -> tuple[int, str] | None:
-    """(step, name) of the earliest non-finite diagnostic, or None."""
+def first_failure(diagnostics: dict) -> tuple[int, str] | None:
+    """(row, what) of the earliest failure in (T, ...) diagnostics, or None: a pressure solve that
+    did not converge (reported first at its step) or a non-finite quantity."""
     worst = None
+    if "pressure_converged" in diagnostics:
+        failed = np.asarray(diagnostics["pressure_converged"]) == 0
+        if failed.any():
+            row = int(np.argmax(failed))
+            residual = float(np.asarray(diagnostics["pressure_residual"])[row])
+            iterations = int(np.asarray(diagnostics["pressure_iterations"])[row])
+            worst = (row, f"the pressure solve did not converge (relative residual {residual:.3g} after "
+                          f"{iterations} iterations; see physics.pressure_tolerance and "
+                          "physics.pressure_max_iterations)")
     for name, values in diagnostics.items():
         values = np.asarray(values, float)
         bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
         if bad.any() and (worst is None or int(np.argmax(bad)) < worst[0]):
-            worst = (int(np.argmax(bad)), name)
+            worst = (int(np.argmax(bad)), f"{name} is not finite (NaN or inf)")
     return worst
 
 
@@ -79,7 +91,9 @@ def segment_lengths(start: int, steps: int, save_every: int) -> list[int]:
 def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme, physics: Physics):
     """Every diagnostic of a state (DESIGN.md Sec. 4), accumulated in float64 when enabled."""
     p = state.particles
-    diag = particle_diagnostics(p, grid, scheme.kernel)
+    staggered = physics.model == "incompressible"
+    inertia = MACGrid(grid).inertia_rows(p.x, scheme.kernel) if staggered else None
+    diag = particle_diagnostics(p, grid, scheme.kernel, inertia)
     wide = jnp.result_type(float)
     diag["grid_kinetic_energy"] = state.grid_kinetic_energy
     gravity = jnp.asarray(params.gravity, wide)
@@ -91,6 +105,11 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
     diag["out_of_domain"] = state.out_of_domain.astype(wide)  # float: diffrax fills save buffers with inf
     speed = jnp.sqrt(jnp.max(jnp.sum(p.v.astype(wide) ** 2, axis=-1)))
     diag["cfl"] = speed * jnp.asarray(dt, wide) / grid.dx
+    if state.pressure is not None:
+        diag["pressure_iterations"] = state.pressure.iterations.astype(wide)
+        diag["pressure_residual"] = state.pressure.residual.astype(wide)
+        diag["pressure_converged"] = state.pressure.converged.astype(wide)
+        diag["divergence"] = state.pressure.divergence.astype(wide)
     return diag
 
 
@@ -193,10 +212,10 @@ def frame_arrays(state: State) -> dict:
 
 
 def _check_finite(obs: dict, first_step: int, dt: float) -> None:
-    bad = first_non_finite(obs)
+    bad = first_failure(obs)
     if bad is not None:
         step = first_step + bad[0]
-        raise NonFiniteError(f"step {step} (t = {step * dt:.6g}): {bad[1]} is not finite (NaN or inf)")
+        raise NonFiniteError(f"step {step} (t = {step * dt:.6g}): {bad[1]}")
 
 
 def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid, state: State,
@@ -289,8 +308,9 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     """
     save_every = save_every or max(steps, 1)
     collect = RunCollector()
-    last = run_segments(scheme, physics, boundary, grid, initial_state(particles, scheme, grid), params, dt,
-                        steps, save_every, check_finite=check_finite, progress=progress, on_segment=collect)
+    start = initial_state(particles, scheme, grid, physics)
+    last = run_segments(scheme, physics, boundary, grid, start, params, dt, steps, save_every,
+                        check_finite=check_finite, progress=progress, on_segment=collect)
     return collect.run(last, float(dt), steps, save_every)
 
 

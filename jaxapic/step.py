@@ -9,21 +9,31 @@ F <- (I + dt grad v) F and J <- (1 + dt tr grad v) J, and particles move x <- x 
 that would leave the region where its stencil fits inside the grid is clamped back and counted.
 
 With ``physics.model = "none"``, no walls and dt = 0 a step is exactly one P2G -> G2P round trip.
+
+``physics.model = "incompressible"`` steps on the staggered MAC grid instead (Jiang et al. 2015,
+Sec. 6; Bridson 2015, Ch. 4-7): P2G to the faces -> gravity -> walls -> pressure projection
+(``physics.fluid``) -> G2P from the faces, then the particles move through the divergence-free
+face velocity with an explicit Runge-Kutta step of diffrax (``physics.advection``, midpoint RK2
+by default).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import mac as staggered
 from .diagnostics import grid_kinetic_energy
 from .grid import Grid, GridState
 from .kernels import inside_bounds, stencil
 from .particles import Particles
+from .physics import fluid
 from .physics.boundary import Boundary
 from .physics.forces import grid_force, mls_stress_momentum
 from .physics.materials import MATERIALS, Material, MaterialParams
@@ -35,28 +45,38 @@ from .schemes.base import (
     safe_divide,
 )
 
-MODELS = ("none", "elastic", "fluid_wc")
+MODELS = ("none", "elastic", "fluid_wc", "incompressible")
 ELASTIC_MATERIALS = ("fixed_corotated", "neo_hookean")
+# explicit Runge-Kutta steps of the incompressible particle advection, from diffrax
+ADVECTION = {"euler": diffrax.Euler, "midpoint": diffrax.Midpoint, "heun": diffrax.Heun,
+             "ralston": diffrax.Ralston, "bosh3": diffrax.Bosh3}
 
 
 @dataclass(frozen=True)
 class Physics:
-    """Static choice of material model: ``model`` none | elastic | fluid_wc and, for elastic, the
-    ``material`` fixed_corotated | neo_hookean."""
+    """Static choice of material model: ``model`` none | elastic | fluid_wc | incompressible and,
+    for elastic, the ``material`` fixed_corotated | neo_hookean. For incompressible: the particle
+    ``advection`` (a key of ADVECTION) and the pressure solve's relative ``pressure_tolerance`` and
+    ``pressure_max_iterations``."""
 
     model: str = "none"
     material: str = "fixed_corotated"
+    advection: str = "midpoint"
+    pressure_tolerance: float = 1e-6
+    pressure_max_iterations: int = 2000
 
     def __post_init__(self):
         if self.model not in MODELS:
             raise ValueError(f'physics.model = "{self.model}": allowed: {", ".join(MODELS)}')
         if self.model == "elastic" and self.material not in ELASTIC_MATERIALS:
             raise ValueError(f'physics.material = "{self.material}": allowed: {", ".join(ELASTIC_MATERIALS)}')
+        if self.advection not in ADVECTION:
+            raise ValueError(f'physics.advection = "{self.advection}": allowed: {", ".join(ADVECTION)}')
 
     @property
     def constitutive(self) -> Material | None:
-        """The energy-density model, or None for ``model = "none"``."""
-        if self.model == "none":
+        """The energy-density model, or None for ``model = "none"`` and ``"incompressible"``."""
+        if self.model in ("none", "incompressible"):
             return None
         return MATERIALS["fluid_wc" if self.model == "fluid_wc" else self.material]()
 
@@ -85,6 +105,7 @@ class State(eqx.Module):
         out_of_domain: particles clamped back into the grid during the last step, () int.
         grid_kinetic_energy: sum_i 1/2 m_i |v_i|^2 of the last step's updated grid, () (float64
             when x64 is enabled).
+        pressure: the last pressure solve's `fluid.PressureStats` (incompressible runs; else None).
     """
 
     particles: Particles
@@ -92,13 +113,19 @@ class State(eqx.Module):
     time: Float[Array, ""]
     out_of_domain: Int[Array, ""]
     grid_kinetic_energy: Float[Array, ""]
+    pressure: fluid.PressureStats | None = None
 
 
-def initial_state(particles: Particles, scheme: TransferScheme, grid: Grid) -> State:
-    """Step 0; its grid kinetic energy is that of the P2G of `particles`."""
+def initial_state(particles: Particles, scheme: TransferScheme, grid: Grid,
+                  physics: Physics | None = None) -> State:
+    """Step 0; its grid kinetic energy is that of the P2G of `particles` (to the MAC faces for
+    the incompressible model)."""
     zero = jnp.zeros((), particles.x.dtype)
-    grid_ke = grid_kinetic_energy(scheme.p2g(particles, grid))
-    return State(particles, jnp.zeros((), jnp.int32), zero, jnp.zeros((), jnp.int32), grid_ke)
+    count = jnp.zeros((), jnp.int32)
+    if physics is not None and physics.model == "incompressible":
+        grid_ke = staggered.p2g(scheme, particles, staggered.MACGrid(grid)).kinetic_energy()
+        return State(particles, count, zero, count, grid_ke, fluid.PressureStats.zero(particles.x.dtype))
+    return State(particles, count, zero, count, grid_kinetic_energy(scheme.p2g(particles, grid)))
 
 
 def particle_stress(material: Material | None, particles: Particles, params: MaterialParams):
@@ -110,6 +137,8 @@ def particle_stress(material: Material | None, particles: Particles, params: Mat
 
 def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
     """A pure ``step(state, params, dt) -> state`` for this static configuration."""
+    if physics.model == "incompressible":
+        return make_incompressible_step(scheme, physics, boundary, grid)
     material = physics.constitutive
     mls = scheme.force_form == "mls"
     lo, hi = inside_bounds(grid, scheme.kernel)
@@ -149,3 +178,64 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
 
     return step
 
+
+
+def particle_bounds(mac: staggered.MACGrid, kernel, thickness: int):
+    """(stencil_lo, stencil_hi, lo, hi), each (d,): the positions whose stencils fit the face grids,
+    and within them the fluid region the particles are kept in (inside the wall layer)."""
+    fit_lo, fit_hi = mac.inside_bounds(kernel)
+    origin, cells = np.asarray(mac.grid.origin), np.asarray(mac.cells)
+    margin = 1e-3 * mac.dx
+    lo = np.maximum(fit_lo, origin + thickness * mac.dx) + margin
+    hi = np.minimum(fit_hi, origin + (cells - thickness) * mac.dx) - margin
+    return fit_lo, fit_hi, lo, hi
+
+
+def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
+    """The MAC-grid step of ``physics.model = "incompressible"``: ``step(state, params, dt)``.
+
+    Walls are free-slip (``boundary.kind = "slip"``, ``thickness`` solid cells) or just the
+    domain edge (``"none"``). Particles pushed into a wall by the advection are put back on its
+    surface (the wall's position condition); `out_of_domain` counts only those clamped because
+    their stencils would leave the grid."""
+    mac = staggered.MACGrid(grid)
+    thickness = boundary.thickness if boundary.kind == "slip" else 0
+    solid = fluid.solid_cells(mac, thickness)
+    faces = fluid.open_faces(solid)
+    fit_lo, fit_hi, lo, hi = particle_bounds(mac, scheme.kernel, thickness)
+    kernel = scheme.kernel
+    solver = ADVECTION[physics.advection]()
+
+    def keep_inside(x):
+        return jnp.clip(x, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
+
+    def step(state: State, params: Params, dt) -> State:
+        p = state.particles
+        dt = jnp.asarray(dt, p.x.dtype)
+        stencils = mac.stencils(p.x, kernel)
+        with jax.named_scope("p2g"):
+            before = staggered.p2g(scheme, p, mac, stencils)
+        with jax.named_scope("grid_update"):
+            gravity = jnp.asarray(params.gravity, p.x.dtype)
+            velocity = tuple(
+                jnp.where((m > 0) & is_open, u + dt * gravity[a], 0.0)
+                for a, (m, u, is_open) in enumerate(zip(before.mass, before.velocity, faces, strict=True)))
+            labels = fluid.label_cells(p.x, mac, solid)
+        with jax.named_scope("pressure"):
+            velocity, stats = fluid.project(velocity, labels, faces, mac, dt, physics.pressure_tolerance,
+                                            physics.pressure_max_iterations)
+        after = staggered.FaceState(before.mass, velocity)
+        with jax.named_scope("g2p"):
+            moved = staggered.g2p(scheme, p, before, after, mac, params.scheme, stencils)
+        with jax.named_scope("advect"):
+            term = diffrax.ODETerm(
+                lambda t, x, args: staggered.interpolate_velocity(velocity, keep_inside(x), mac, kernel))
+            zero = jnp.zeros((), p.x.dtype)
+            solver_state = solver.init(term, zero, dt, p.x, None)
+            x = solver.step(term, zero, dt, p.x, None, solver_state, False)[0]
+            outside = (x < jnp.asarray(fit_lo, x.dtype)) | (x >= jnp.asarray(fit_hi, x.dtype))
+            out = jnp.sum(jnp.any(outside, axis=-1)).astype(jnp.int32)
+        particles = eqx.tree_at(lambda q: (q.x, q.v, q.C), p, (keep_inside(x), moved.v, moved.C))
+        return State(particles, state.step + 1, state.time + dt, out, after.kinetic_energy(), stats)
+
+    return step

@@ -28,7 +28,7 @@ from .diagnostics import momentum_scales, total_energy
 from .experiment import Experiment, build
 from .io import save_figure, write_csv, write_run
 from .options import ConfigError
-from .simulate import BatchCollector, first_non_finite, run_segments
+from .simulate import BatchCollector, first_failure, run_segments
 
 
 def split_values(text: str) -> list[str]:
@@ -113,9 +113,10 @@ def run_batch(exps: list[Experiment], progress: bool = False):
 
 
 def summarize(assignment: dict, exp: Experiment, run, seconds: float, batch: int) -> dict:
-    """One row of summary.csv; ``non-finite`` names the first NaN / inf (step: quantity), if any."""
+    """One row of summary.csv; ``non-finite`` names the first NaN / inf or failed pressure solve
+    (step: what), if any."""
     d = run.diagnostics
-    bad = first_non_finite(d)
+    bad = first_failure(d)
     energy = total_energy(d)
     scales = momentum_scales(exp.particles)
     L = d["angular_momentum"].reshape(len(energy), -1)

@@ -30,12 +30,22 @@ def wave_speed(model: str, params: MaterialParams, density: float) -> float:
     return 0.0
 
 
+def free_fall_speed(gravity, extent) -> float:
+    """sqrt(2 |g| h): the speed reached falling the domain's height h along g (`extent`, (d,))."""
+    g = np.asarray(gravity, float)
+    return math.sqrt(2 * abs(float(np.asarray(extent, float) @ g)))
+
+
 def resolve_dt(dt, cfl: float, allow_unstable: bool, model: str, params: MaterialParams,
-               particles, dx: float) -> float:
-    """The time step to use: `dt` checked against the CFL limit, or chosen when dt == "auto"."""
+               particles, dx: float, fall_speed: float = 0.0) -> float:
+    """The time step to use: `dt` checked against the CFL limit, or chosen when dt == "auto".
+
+    An incompressible liquid has no wave speed to resolve; its speed bound is the larger of the
+    initial speeds and `fall_speed` (`free_fall_speed` of the domain), since it speeds up as it
+    falls and dt is fixed for the run."""
     mass, volume = np.asarray(particles.mass), np.asarray(particles.volume)
     c = wave_speed(model, params, float(np.min(mass / volume)))  # the lightest carries the fastest wave
-    v_max = float(np.max(np.linalg.norm(np.asarray(particles.v), axis=-1)))
+    v_max = max(float(np.max(np.linalg.norm(np.asarray(particles.v), axis=-1))), fall_speed)
     speed = c + v_max
     if dt == "auto":
         if speed == 0:

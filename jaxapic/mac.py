@@ -1,0 +1,139 @@
+"""The staggered MAC grid (Harlow & Welch 1965) and the particle transfers onto its faces.
+
+The cells are the squares (cubes) between the nodes of a `Grid`: ``grid.shape - 1`` cells per
+axis covering the same box, pressure at cell centres, velocity component a on the faces normal to
+axis a. Each component's faces form a regular grid of their own (`MACGrid.face_grid`), so the
+stencils, scatters and gathers of the collocated grid carry over unchanged: P2G scatters m_p and
+m_p (v_pa + c_pa . d_iap) to component a's faces with its own stencil, and G2P hands every
+scheme a `GridSample` with one block per component (Jiang et al. 2015, Sec. 6: c_pa =
+sum_i grad w_iap v~_ia for the multilinear kernel, B_p D_p^-1 row by row for quadratic and cubic,
+the smooth-kernel MAC APIC of Ding, Shinar & Schroeder 2020).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .grid import Grid
+from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil
+from .particles import Particles
+from .schemes.base import (
+    GridSample,
+    SchemeParams,
+    TransferScheme,
+    gather_from_nodes,
+    interpolate,
+    p2g_scatter,
+)
+
+
+@dataclass(frozen=True)
+class MACGrid:
+    """The MAC cells between the nodes of `grid` (static, hashable).
+
+    Attributes:
+        grid: the node grid; cell (i, j[, k]) spans nodes i..i+1 along each axis.
+    """
+
+    grid: Grid
+
+    @property
+    def ndim(self) -> int:
+        return self.grid.ndim
+
+    @property
+    def dx(self) -> float:
+        return self.grid.dx
+
+    @property
+    def cells(self) -> tuple[int, ...]:
+        """Cells per axis, ``grid.shape - 1``."""
+        return tuple(n - 1 for n in self.grid.shape)
+
+    def face_grid(self, axis: int) -> Grid:
+        """The faces normal to `axis` as a grid: nodes along `axis`, cell centres across it."""
+        shape = tuple(n if a == axis else n - 1 for a, n in enumerate(self.grid.shape))
+        origin = tuple(o if a == axis else o + 0.5 * self.dx for a, o in enumerate(self.grid.origin))
+        return Grid(shape, self.dx, origin)
+
+    @property
+    def face_grids(self) -> tuple[Grid, ...]:
+        return tuple(self.face_grid(a) for a in range(self.ndim))
+
+    def cell_centres(self, dtype=None) -> Float[Array, "*cells d"]:
+        """Positions of the cell centres, (*cells, d)."""
+        centre = tuple(o + 0.5 * self.dx for o in self.grid.origin)
+        return Grid(self.cells, self.dx, centre).node_positions(dtype)
+
+    def stencils(self, x: Float[Array, "n d"], kernel: Kernel) -> tuple[Stencil, ...]:
+        """One stencil per velocity component, on that component's faces."""
+        return tuple(stencil(x, g, kernel) for g in self.face_grids)
+
+    def inertia_rows(self, x: Float[Array, "n d"], kernel: Kernel) -> Float[Array, "n d d"]:
+        """D_p per velocity component: row a is the diagonal of D_p on component a's faces."""
+        return jnp.stack([inertia_diagonal(x, g, kernel) for g in self.face_grids], axis=-2)
+
+    def inside_bounds(self, kernel: Kernel) -> tuple[np.ndarray, np.ndarray]:
+        """[lo, hi) per axis of the positions whose stencils fit inside every face grid."""
+        bounds = [inside_bounds(g, kernel) for g in self.face_grids]
+        return np.max([b[0] for b in bounds], axis=0), np.min([b[1] for b in bounds], axis=0)
+
+
+class FaceState(eqx.Module):
+    """Fields on the MAC faces, one entry per velocity component a.
+
+    Attributes:
+        mass: face masses m_ia, each of its face grid's shape (mass units).
+        velocity: face velocities u_ia, same shapes (length/time); 0 where the mass is 0.
+    """
+
+    mass: tuple
+    velocity: tuple
+
+    def kinetic_energy(self) -> Float[Array, ""]:
+        """sum_a sum_i 1/2 m_ia u_ia^2, accumulated in float64 when x64 is enabled."""
+        wide = jnp.result_type(float)
+        return sum(0.5 * jnp.sum(m.astype(wide) * u.astype(wide) ** 2)
+                   for m, u in zip(self.mass, self.velocity, strict=True))
+
+
+def p2g(scheme: TransferScheme, particles: Particles, mac: MACGrid,
+        stencils: tuple[Stencil, ...] | None = None) -> FaceState:
+    """Particle-to-face transfer: per component a, (m u)_ia = sum_p w_iap (m_p v_pa + (Q_p d_iap)_a)
+    with Q_p the scheme's affine momentum (``TransferScheme.affine_momentum``)."""
+    with jax.named_scope(f"{scheme.name}_mac_p2g"):
+        stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
+        affine = scheme.affine_momentum(particles)
+        faces = [
+            p2g_scatter(st, particles.mass, particles.v[:, a:a + 1],
+                        None if affine is None else affine[:, a:a + 1, :], g)
+            for a, (st, g) in enumerate(zip(stencils, mac.face_grids, strict=True))
+        ]
+        return FaceState(tuple(f.mass for f in faces), tuple(f.velocity[..., 0] for f in faces))
+
+
+def face_sample(stencils: tuple[Stencil, ...], before: FaceState, after: FaceState) -> GridSample:
+    """The `GridSample` of the face velocities: one block per component."""
+    return GridSample([(st, gather_from_nodes(u[..., None], st), gather_from_nodes(u0[..., None], st))
+                       for st, u, u0 in zip(stencils, after.velocity, before.velocity, strict=True)])
+
+
+def g2p(scheme: TransferScheme, particles: Particles, before: FaceState, after: FaceState, mac: MACGrid,
+        params: SchemeParams | None = None, stencils: tuple[Stencil, ...] | None = None) -> Particles:
+    """Face-to-particle transfer with the scheme's own G2P rule: new v (n, d) and C (n, d, d)."""
+    with jax.named_scope(f"{scheme.name}_mac_g2p"):
+        stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
+        v, C = scheme.g2p_velocity(particles, face_sample(stencils, before, after), params or SchemeParams())
+        return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
+
+
+def interpolate_velocity(velocity: tuple, x: Float[Array, "n d"], mac: MACGrid, kernel: Kernel):
+    """The face velocity field at positions x, (n, d): component a interpolated from its faces."""
+    return jnp.stack([interpolate(st, gather_from_nodes(u[..., None], st))[:, 0]
+                      for st, u in zip(mac.stencils(x, kernel), velocity, strict=True)], axis=-1)
