@@ -12,6 +12,8 @@ grid's extent, so every scene fits any grid.
     colliding_disks  two elastic disks (3D: balls) flying at each other (Sulsky et al. 1995)
     falling_block  particles uniform at random in a box with an initial velocity (as in mpm88)
     dam_break      a block of fluid at rest in the lower corner
+    drop           a liquid ball (disk) falling into a pool
+    sloshing_tank  a pool whose surface starts in its first sloshing mode, h = depth + A cos(pi x / L)
     vibrating_bar  a bar along x fixed at its left end, moving in its first axial mode
     file           particles read from an initial-state HDF5 file (see ``io.read_initial_state``)
 """
@@ -155,6 +157,53 @@ def _dam_break(p: dict, grid: Grid, dtype, key) -> Particles:
     return make_particles(x, mass=p["density"] * vol, volume=vol)
 
 
+def _pool_corners(p: dict, grid: Grid, depth_fraction: float):
+    """The pool box: the given lo / hi, or the grid inset by 2 cells (walls of thickness 2) and
+    `depth_fraction` of the height deep."""
+    lo = np.asarray(p["lo"] if p["lo"] is not None else grid.lower + 2 * grid.dx)
+    if p["hi"] is not None:
+        hi = np.asarray(p["hi"])
+    else:
+        hi = grid.upper - 2 * grid.dx
+        hi[1] = lo[1] + depth_fraction * (grid.upper - grid.lower)[1]
+    if np.any(hi <= lo):
+        raise ConfigError(f"scene.lo = {lo.tolist()}, scene.hi = {hi.tolist()}: need hi > lo on every axis")
+    return lo, hi
+
+
+def _drop(p: dict, grid: Grid, dtype, key) -> Particles:
+    lo, hi = _pool_corners(p, grid, 0.3)
+    extent = grid.upper - grid.lower
+    center = np.asarray(p["center"] if p["center"] is not None else _extent_point(grid, 0.5)
+                        + np.eye(grid.ndim)[1] * 0.2 * extent[1])
+    radius = p["radius"] or 0.12 * float(np.min(extent))
+    if center[1] - radius <= hi[1]:
+        raise ConfigError(f"scene.center = {center.tolist()}, scene.radius = {radius}: the drop must start "
+                          f"above the pool surface (y = {hi[1]}); allowed: center[1] - radius > {hi[1]}")
+    key_pool, key_drop = jax.random.split(key)
+    x_pool, vol = sample_box(lo, hi, grid.dx, p["ppc"], p["jitter"], key_pool, dtype)
+    x_drop, _ = sample_ball(center, radius, grid.dx, p["ppc"], p["jitter"], key_drop, dtype)
+    v_drop = jnp.broadcast_to(_velocity(p["velocity"], grid, dtype), x_drop.shape)
+    v = jnp.concatenate([jnp.zeros_like(x_pool), v_drop])
+    return make_particles(jnp.concatenate([x_pool, x_drop]), v, mass=p["density"] * vol, volume=vol)
+
+
+def _sloshing_tank(p: dict, grid: Grid, dtype, key) -> Particles:
+    lo, hi = _pool_corners(p, grid, 0.4)
+    width = hi[0] - lo[0]
+    amplitude = p["amplitude"]
+    if amplitude >= hi[1] - lo[1]:
+        raise ConfigError(f"scene.amplitude = {amplitude}: must be below the mean depth {hi[1] - lo[1]:.6g}")
+    top = hi.copy()
+    top[1] += amplitude
+    x, vol = sample_box(lo, top, grid.dx, p["ppc"], p["jitter"], key, dtype)
+    lattice, _ = sample_box(lo, top, grid.dx, p["ppc"], 0.0, key, np.float64)  # membership before jitter
+    lattice = np.asarray(lattice)
+    surface = hi[1] + amplitude * np.cos(np.pi * (lattice[:, 0] - lo[0]) / width)
+    keep = lattice[:, 1] < surface
+    return make_particles(x[keep], mass=p["density"] * vol, volume=vol)
+
+
 def _vibrating_bar(p: dict, grid: Grid, dtype, key) -> Particles:
     extent = grid.upper - grid.lower
     fixed = p["fixed_end"] if p["fixed_end"] is not None else float(grid.lower[0] + 2 * grid.dx)
@@ -219,6 +268,22 @@ SCENES: dict[str, Scene] = {
         "size": Option(None, "vector", "extent of the column; default 25% wide, 50% high (25% deep)"),
         **_FILL,
     }, "a fluid column at rest in the lower corner"),
+    "drop": Scene(_drop, {
+        "lo": Option(None, "vector", "lower corner of the pool; default 2 cells in from the grid's corner"),
+        "hi": Option(None, "vector", "upper corner of the pool; default 2 cells in, 30% of the height deep"),
+        "center": Option(None, "vector", "centre of the drop; default mid-width, 70% of the height"),
+        "radius": Option(None, "float", "radius of the drop; default 12% of the smallest extent",
+                         positive=True),
+        "velocity": Option(None, "vector", "initial velocity of the drop; default 0", traced=True),
+        **_FILL,
+    }, "a liquid ball (disk) falling into a pool"),
+    "sloshing_tank": Scene(_sloshing_tank, {
+        "lo": Option(None, "vector", "lower corner of the tank's liquid; default 2 cells in from the corner"),
+        "hi": Option(None, "vector", "upper corner at the mean surface; default 2 cells in, 40% deep"),
+        "amplitude": Option(0.05, "float", "surface height of the first mode, h = depth + A cos(pi x / L)",
+                            positive=True),
+        **_FILL,
+    }, "a tank whose surface starts tilted in its first sloshing mode"),
     "vibrating_bar": Scene(_vibrating_bar, {
         "fixed_end": Option(None, "float", "x of the fixed end; default 2 cells from the lower x end "
                             "(the last node of a sticky wall of thickness 3)"),

@@ -1,0 +1,174 @@
+"""Incompressible liquids with every transfer scheme: the dam break against Martin & Moyce (1952)
+and the inviscid Taylor-Green vortex, with pic, flip, pic_flip (0.97), rpic and apic on the MAC
+grid (``physics.model = "incompressible"``).
+
+Each scene is one ``jaxapic sweep`` over ``scheme.name``, written to ``OUT/<scene>/``. On top:
+- ``<scene>_energy.png``: kinetic energy (with the affine part) against time, every scheme;
+- ``<scene>_snapshots.png``: the particles of every scheme at the same times;
+- ``dam_break_front.png``: the surge front Z = z / a against T = t sqrt(2 g / a) with the
+  experiment's points (Martin & Moyce 1952, Phil. Trans. R. Soc. A 244, a column of width a and
+  height 2a, n^2 = 2, a = 2.25 in), z measured from the wall the column leaned on;
+- ``fluid_comparison.md``, ``<scene>.csv``: the front's relative error at the measured times and the
+  Taylor-Green kinetic energy kept.
+
+    python experiments/fluid_comparison.py --out results/fluid_comparison [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.sweep import run_sweep  # noqa: E402
+
+SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
+SCENES = {"dam_break": "configs/dam_break.toml", "taylor_green_vortex": "configs/taylor_green_vortex.toml"}
+QUICK = {"dam_break": ["time.steps=120"], "taylor_green_vortex": ["time.steps=40"]}
+STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}
+# Martin & Moyce (1952), n^2 = 2: (T, Z) of the surge front
+MARTIN_MOYCE = np.array([(0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), (3.345, 4.134),
+                         (4.034, 4.944), (5.091, 6.980)])
+
+
+def column_scales(config: dict) -> tuple[float, float, float]:
+    """(a, wall, g) of a dam break config: the column width, the x of the wall it leans on, |g|."""
+    scene = config["scene"]
+    return float(scene["size"][0]), float(scene["lo"][0]), float(np.linalg.norm(config["physics"]["gravity"]))
+
+
+def surge_front(run: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Z) of a dam-break run, one per frame: T = t sqrt(2 g / a), Z = (max_p x_p - wall) / a."""
+    a, wall, g = column_scales(tomllib.loads(run["attrs"]["config"]))
+    frames = run["frames"]
+    return frames["time"] * np.sqrt(2 * g / a), (frames["x"][:, :, 0].max(axis=1) - wall) / a
+
+
+def front_errors(T: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """Relative error (Z_sim - Z_exp) / Z_exp at each Martin & Moyce time the run reached (NaN after)."""
+    reached = MARTIN_MOYCE[:, 0] <= T[-1]
+    Z_sim = np.interp(MARTIN_MOYCE[:, 0], T, Z)
+    return np.where(reached, (Z_sim - MARTIN_MOYCE[:, 1]) / MARTIN_MOYCE[:, 1], np.nan)
+
+
+def kinetic_energy(d: dict) -> np.ndarray:
+    return d["kinetic_energy"] + d["affine_kinetic_energy"]
+
+
+def snapshots(runs: dict, path: Path, title: str) -> None:
+    """Particles of every scheme (rows) at four common frame times (columns)."""
+    first = next(iter(runs.values()))
+    frames = np.linspace(0, len(first["frames"]["time"]) - 1, 4).round().astype(int)
+    config = tomllib.loads(first["attrs"]["config"])
+    shape, dx = config["grid"]["shape"], config["grid"]["dx"]
+    extent = (np.asarray(shape) - 1) * dx
+    fig, axes = plt.subplots(len(runs), len(frames), figsize=(3.2 * len(frames) * extent[0] / extent[1] / 1.5,
+                                                           2.2 * len(runs)), squeeze=False)
+    for row, (name, run) in zip(axes, runs.items(), strict=True):
+        x, v = run["frames"]["x"], run["frames"]["v"]
+        speed_max = max(float(np.linalg.norm(v, axis=-1).max()), 1e-12)
+        for ax, i in zip(row, frames, strict=True):
+            ax.scatter(x[i, :, 0], x[i, :, 1], s=0.3, c=np.linalg.norm(v[i], axis=-1), cmap="viridis",
+                       vmin=0, vmax=speed_max, rasterized=True)
+            ax.set_xlim(0, extent[0])
+            ax.set_ylim(0, extent[1])
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if name == next(iter(runs)):
+                ax.set_title(f"t = {run['frames']['time'][i]:.3f}")
+        row[0].set_ylabel(name)
+    fig.suptitle(f"{title} (colour: speed)")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/fluid_comparison", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+
+    rows, runs_by_scene = [], {}
+    for scene, path in SCENES.items():
+        folder = out / scene
+        summary = run_sweep(path, QUICK[scene] if args.quick else [], ["scheme.name=" + ",".join(SCHEMES)],
+                            folder, log=lambda *_: None, progress=not args.quiet)
+        runs = {row["scheme.name"]: read_run(folder / f"{row['run']}.h5") for row in summary}
+        runs_by_scene[scene] = runs
+        fig, ax = plt.subplots(figsize=(6, 3.8))
+        for name, run in runs.items():
+            d = run["diagnostics"]
+            ax.plot(d["time"], kinetic_energy(d), linestyle=STYLES[name], lw=2, label=name)
+        ax.set_xlabel("time")
+        ax.set_title(f"{scene}: kinetic energy (with the affine part)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        save_figure(fig, out / f"{scene}_energy.png")
+        snapshots(runs, out / f"{scene}_snapshots.png", f"{scene}: {Path(path).name}")
+        for row in summary:
+            name = row["scheme.name"]
+            d = runs[name]["diagnostics"]
+            ke = kinetic_energy(d)
+            record = {"scene": scene, "scheme": name, "steps": len(d["time"]) - 1,
+                      "max pressure iterations": int(d["pressure_iterations"].max()),
+                      "max divergence x dt": float(d["divergence"].max()), "wall s": row["wall s (batch)"]}
+            if scene == "dam_break":
+                errors = front_errors(*surge_front(runs[name]))
+                times = MARTIN_MOYCE[:, 0]
+                record.update({f"front error T={t:.3g}": e for t, e in zip(times, errors, strict=True)})
+            else:
+                record["final KE / initial KE"] = ke[-1] / ke[0]
+            rows.append(record)
+            shown = {k.removeprefix("front error "): v for k, v in record.items()
+                     if k.startswith("front error") or k == "final KE / initial KE"}
+            print(f"{scene:20s} {name:9s} " + "  ".join(f"{k} {v:+.3f}" for k, v in shown.items()))
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, run in runs_by_scene["dam_break"].items():
+        T, Z = surge_front(run)
+        ax.plot(T, Z, linestyle=STYLES[name], lw=2, label=name)
+    ax.plot(*MARTIN_MOYCE.T, "ko", label="Martin & Moyce (1952)")
+    ax.fill_between(MARTIN_MOYCE[:, 0], 0.85 * MARTIN_MOYCE[:, 1], 1.15 * MARTIN_MOYCE[:, 1], color="k",
+                    alpha=0.08, label="±15%")
+    ax.set_xlabel("T = t √(2g/a)")
+    ax.set_ylabel("Z = z / a")
+    ax.set_title("dam break: surge front")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, out / "dam_break_front.png")
+
+    for scene in SCENES:
+        write_csv(out / f"{scene}.csv", [r for r in rows if r["scene"] == scene])
+    dam = [r for r in rows if r["scene"] == "dam_break"]
+    times = [k for k in dam[0] if k.startswith("front error")]
+    lines = markdown_table(["scheme", *(k.removeprefix("front error ") for k in times)],
+                           [[r["scheme"], *(f"{r[k]:+.1%}" if np.isfinite(r[k]) else "" for k in times)]
+                            for r in dam])
+    tg = [r for r in rows if r["scene"] == "taylor_green_vortex"]
+    lines += [""] + markdown_table(["scheme", "Taylor-Green KE(T) / KE(0)", "max pressure iterations"],
+                                   [[r["scheme"], f"{r['final KE / initial KE']:.4f}",
+                                     r["max pressure iterations"]] for r in tg])
+    write_text(out / "fluid_comparison.md", lines)
+    print(f"wrote the runs ({out}/<scene>/run_*.h5), figures {out}/dam_break_front.png, "
+          f"{out}/<scene>_energy.png and {out}/<scene>_snapshots.png, tables {out}/fluid_comparison.md "
+          f"and {out}/<scene>.csv")
+
+
+if __name__ == "__main__":
+    main()
