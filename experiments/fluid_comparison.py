@@ -35,7 +35,11 @@ from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 SCENES = {"dam_break": "configs/dam_break.toml", "taylor_green_vortex": "configs/taylor_green_vortex.toml"}
-QUICK = {"dam_break": ["time.steps=120"], "taylor_green_vortex": ["time.steps=40"]}
+# --quick: half the resolution (a = 12 cells), a fraction of the time
+QUICK = {"dam_break": ["grid.shape=[65,33]", "grid.dx=0.015625", "scene.lo=[0.03125,0.03125]",
+                       "time.steps=50"],
+         "taylor_green_vortex": ["grid.shape=[33,33]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
+                                 "scene.hi=[0.9375,0.9375]", "time.steps=25"]}
 STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}
 # Martin & Moyce (1952), n^2 = 2: (T, Z) of the surge front
 MARTIN_MOYCE = np.array([(0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), (3.345, 4.134),
