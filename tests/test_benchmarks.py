@@ -25,3 +25,10 @@ def test_gradient_cost_runs(capsys):
          "--set", "grid.shape=[16,16]", "--set", "grid.dx=0.0625"])
     assert [r[0] for r in rows] == ["forward", "gradient, checkpoints=4 (all)", "gradient, checkpoints=2"]
     assert "memory MB" in capsys.readouterr().out
+
+
+def test_fluid_step_runs(capsys):
+    rows = runpy.run_path("benchmarks/fluid_step.py", run_name="bench")["main"](
+        ["--cases", "2d", "--cells", "16", "--steps", "2", "--warmup", "1", "--repeats", "1"])
+    assert [r["case"] for r in rows] == ["2d 16^2"] and rows[0]["CG iterations"] > 0
+    assert "pressure share" in capsys.readouterr().out
