@@ -1,7 +1,7 @@
 """Steps/s of the incompressible dam break (MAC grid, pressure projection) and the share of the step
 time the pressure solve takes: 2D at 128^2 cells and 3D at 64^3 cells, float32 by default.
 
-Each case is ``configs/dam_break*.toml`` rescaled to the grid (column a = cells / 8 wide, 2a high;
+Each case is ``configs/dam_break*.toml`` rescaled to the grid (column a = 3 cells / 16 wide, 2a high;
 in 3D half the tank deep), run ``--warmup`` steps into the collapse so the solve sees a moving
 free surface. Then, each compiled once (timed apart) and run ``--repeats`` times with
 ``block_until_ready``: ``--steps`` steps through jaxapic's loop, and the pressure projection alone
@@ -32,11 +32,12 @@ CASES = {"2d": ("configs/dam_break.toml", 128), "3d": ("configs/dam_break_3d.tom
 
 
 def case_overrides(dim: str, cells: int, precision: str) -> list[str]:
-    """The dam break on `cells` cells per axis (a unit box), column a = cells / 8 wide."""
+    """The dam break on `cells` cells per axis (a unit box), column a = 3/16 of it wide (as in
+    configs/dam_break.toml)."""
     d = 2 if dim == "2d" else 3
     dx = 1.0 / cells
     wall = 2 * dx
-    a = cells // 8 * dx
+    a = (3 * cells // 16) * dx
     size = [a, 2 * a] + ([0.5 - wall] if d == 3 else [])
     return [f"grid.shape={[cells + 1] * d}", f"grid.dx={dx}", f"scene.lo={[wall] * d}", f"scene.size={size}",
             f"precision={precision}"]

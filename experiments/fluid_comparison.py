@@ -2,12 +2,16 @@
 and the inviscid Taylor-Green vortex, with pic, flip, pic_flip (0.97), rpic and apic on the MAC
 grid (``physics.model = "incompressible"``).
 
-Each scene is one ``jaxapic sweep`` over ``scheme.name``, written to ``OUT/<scene>/``. On top:
-- ``<scene>_energy.png``: kinetic energy (with the affine part) against time, every scheme;
+Each scene is one ``jaxapic sweep`` over ``scheme.name`` (the dam break also over
+``boundary.kind``: no-slip walls as in its config and in the experiment's tank, and free-slip
+ones), written to ``OUT/<scene>/``. On top:
+- ``<scene>_energy.png``: kinetic energy (with the affine part) against time, every scheme, with
+  the config's walls;
 - ``<scene>_snapshots.png``: the particles of every scheme at the same times;
 - ``dam_break_front.png``: the surge front Z = z / a against T = t sqrt(2 g / a) with the
-  experiment's points (Martin & Moyce 1952, Phil. Trans. R. Soc. A 244, a column of width a and
-  height 2a, n^2 = 2, a = 2.25 in), z measured from the wall the column leaned on;
+  experiment's points, one panel per wall kind (Martin & Moyce 1952, Phil. Trans. R. Soc. A 244,
+  a column of width a and height 2a, n^2 = 2, a = 2.25 in), z measured from the wall the column
+  leaned on;
 - ``fluid_comparison.md``, ``<scene>.csv``: the front's relative error at the measured times and the
   Taylor-Green kinetic energy kept.
 
@@ -41,29 +45,37 @@ QUICK = {"dam_break": ["grid.shape=[65,33]", "grid.dx=0.015625", "scene.lo=[0.03
          "taylor_green_vortex": ["grid.shape=[33,33]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
                                  "scene.hi=[0.9375,0.9375]", "time.steps=25"]}
 STYLES = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}
+WALLS = {"sticky": "no-slip", "slip": "free-slip"}  # the dam break runs with both
 # Martin & Moyce (1952), n^2 = 2: (T, Z) of the surge front
 MARTIN_MOYCE = np.array([(0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), (3.345, 4.134),
                          (4.034, 4.944), (5.091, 6.980)])
 
 
-def column_scales(config: dict) -> tuple[float, float, float]:
-    """(a, wall, g) of a dam break config: the column width, the x of the wall it leans on, |g|."""
-    scene = config["scene"]
-    return float(scene["size"][0]), float(scene["lo"][0]), float(np.linalg.norm(config["physics"]["gravity"]))
+def column_scales(config: dict) -> tuple[float, float, float, float]:
+    """(a, wall, g, reach) of a dam break config: the column width, the x of the wall it leans on,
+    |g| and the tank's length in units of a (the far wall is at Z = reach)."""
+    scene, grid, boundary = config["scene"], config["grid"], config["boundary"]
+    a, wall = float(scene["size"][0]), float(scene["lo"][0])
+    cells = grid["shape"][0] - 1
+    thickness = boundary["thickness"] if boundary["kind"] in ("slip", "sticky") else 0
+    far_wall = grid.get("origin", [0.0])[0] + (cells - thickness) * grid["dx"]
+    return a, wall, float(np.linalg.norm(config["physics"]["gravity"])), (far_wall - wall) / a
 
 
-def surge_front(run: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(T, Z) of a dam-break run, one per frame: T = t sqrt(2 g / a), Z = (max_p x_p - wall) / a."""
-    a, wall, g = column_scales(tomllib.loads(run["attrs"]["config"]))
+def surge_front(run: dict) -> tuple[np.ndarray, np.ndarray, float]:
+    """(T, Z, reach) of a dam-break run, a (T, Z) per frame: T = t sqrt(2 g / a),
+    Z = (max_p x_p - wall) / a."""
+    a, wall, g, reach = column_scales(tomllib.loads(run["attrs"]["config"]))
     frames = run["frames"]
-    return frames["time"] * np.sqrt(2 * g / a), (frames["x"][:, :, 0].max(axis=1) - wall) / a
+    return frames["time"] * np.sqrt(2 * g / a), (frames["x"][:, :, 0].max(axis=1) - wall) / a, reach
 
 
-def front_errors(T: np.ndarray, Z: np.ndarray) -> np.ndarray:
-    """Relative error (Z_sim - Z_exp) / Z_exp at each Martin & Moyce time the run reached (NaN after)."""
-    reached = MARTIN_MOYCE[:, 0] <= T[-1]
+def front_errors(T: np.ndarray, Z: np.ndarray, reach: float) -> np.ndarray:
+    """Relative error (Z_sim - Z_exp) / Z_exp at each Martin & Moyce point the run can show: NaN past
+    the run's last time and where the experiment's front is beyond the far wall (Z_exp > reach)."""
+    shown = (MARTIN_MOYCE[:, 0] <= T[-1]) & (MARTIN_MOYCE[:, 1] < reach)
     Z_sim = np.interp(MARTIN_MOYCE[:, 0], T, Z)
-    return np.where(reached, (Z_sim - MARTIN_MOYCE[:, 1]) / MARTIN_MOYCE[:, 1], np.nan)
+    return np.where(shown, (Z_sim - MARTIN_MOYCE[:, 1]) / MARTIN_MOYCE[:, 1], np.nan)
 
 
 def kinetic_energy(d: dict) -> np.ndarray:
@@ -98,6 +110,42 @@ def snapshots(runs: dict, path: Path, title: str) -> None:
     save_figure(fig, path)
 
 
+def energy_figure(runs: dict, path: Path, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for name, run in runs.items():
+        d = run["diagnostics"]
+        ax.plot(d["time"], kinetic_energy(d), linestyle=STYLES[name], lw=2, label=name)
+    ax.set_xlabel("time")
+    ax.set_title(f"{title}: kinetic energy (with the affine part)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def front_figure(runs: dict, path: Path) -> None:
+    """Z(T) of every scheme, one panel per wall kind, with the experiment's points."""
+    kinds = sorted({walls for _, walls in runs}, key=list(WALLS).index)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(6 * len(kinds), 4), squeeze=False)
+    for ax, kind in zip(axes[0], kinds, strict=True):
+        for (name, walls), run in runs.items():
+            if walls == kind:
+                T, Z, reach = surge_front(run)
+                ax.plot(T, Z, linestyle=STYLES[name], lw=2, label=name)
+        ax.axhline(reach, color="grey", lw=1)
+        ax.text(0.1, reach, "far wall", va="bottom", color="grey")
+        ax.plot(*MARTIN_MOYCE.T, "ko", label="Martin & Moyce (1952)")
+        ax.fill_between(MARTIN_MOYCE[:, 0], 0.85 * MARTIN_MOYCE[:, 1], 1.15 * MARTIN_MOYCE[:, 1], color="k",
+                        alpha=0.08, label="±15%")
+        ax.set_xlabel("T = t √(2g/a)")
+        ax.set_ylabel("Z = z / a")
+        ax.set_title(f"dam break surge front, {WALLS[kind]} walls")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/fluid_comparison", help="output folder")
@@ -106,64 +154,51 @@ def main(argv=None):
     args = parser.parse_args(argv)
     out = Path(args.out)
 
-    rows, runs_by_scene = [], {}
+    rows, fronts = [], {}
     for scene, path in SCENES.items():
         folder = out / scene
-        summary = run_sweep(path, QUICK[scene] if args.quick else [], ["scheme.name=" + ",".join(SCHEMES)],
-                            folder, log=lambda *_: None, progress=not args.quiet)
-        runs = {row["scheme.name"]: read_run(folder / f"{row['run']}.h5") for row in summary}
-        runs_by_scene[scene] = runs
-        fig, ax = plt.subplots(figsize=(6, 3.8))
-        for name, run in runs.items():
-            d = run["diagnostics"]
-            ax.plot(d["time"], kinetic_energy(d), linestyle=STYLES[name], lw=2, label=name)
-        ax.set_xlabel("time")
-        ax.set_title(f"{scene}: kinetic energy (with the affine part)")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        save_figure(fig, out / f"{scene}_energy.png")
-        snapshots(runs, out / f"{scene}_snapshots.png", f"{scene}: {Path(path).name}")
+        overs = ["scheme.name=" + ",".join(SCHEMES)]
+        if scene == "dam_break":
+            overs.append("boundary.kind=" + ",".join(WALLS))
+        summary = run_sweep(path, QUICK[scene] if args.quick else [], overs, folder, log=lambda *_: None,
+                            progress=not args.quiet)
+        runs = {}
         for row in summary:
-            name = row["scheme.name"]
-            d = runs[name]["diagnostics"]
+            run = read_run(folder / f"{row['run']}.h5")
+            walls = tomllib.loads(run["attrs"]["config"])["boundary"]["kind"]
+            runs[row["scheme.name"], walls] = run
+            d = run["diagnostics"]
             ke = kinetic_energy(d)
-            record = {"scene": scene, "scheme": name, "steps": len(d["time"]) - 1,
+            record = {"scene": scene, "scheme": row["scheme.name"], "walls": walls,
+                      "steps": len(d["time"]) - 1,
                       "max pressure iterations": int(d["pressure_iterations"].max()),
                       "max divergence x dt": float(d["divergence"].max()), "wall s": row["wall s (batch)"]}
             if scene == "dam_break":
-                errors = front_errors(*surge_front(runs[name]))
-                times = MARTIN_MOYCE[:, 0]
-                record.update({f"front error T={t:.3g}": e for t, e in zip(times, errors, strict=True)})
+                fronts[row["scheme.name"], walls] = run
+                errors = front_errors(*surge_front(run))
+                record.update({f"front error T={t:.3g}": e
+                               for t, e in zip(MARTIN_MOYCE[:, 0], errors, strict=True)})
             else:
                 record["final KE / initial KE"] = ke[-1] / ke[0]
             rows.append(record)
             shown = {k.removeprefix("front error "): v for k, v in record.items()
                      if k.startswith("front error") or k == "final KE / initial KE"}
-            print(f"{scene:20s} {name:9s} " + "  ".join(f"{k} {v:+.3f}" for k, v in shown.items()))
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, run in runs_by_scene["dam_break"].items():
-        T, Z = surge_front(run)
-        ax.plot(T, Z, linestyle=STYLES[name], lw=2, label=name)
-    ax.plot(*MARTIN_MOYCE.T, "ko", label="Martin & Moyce (1952)")
-    ax.fill_between(MARTIN_MOYCE[:, 0], 0.85 * MARTIN_MOYCE[:, 1], 1.15 * MARTIN_MOYCE[:, 1], color="k",
-                    alpha=0.08, label="±15%")
-    ax.set_xlabel("T = t √(2g/a)")
-    ax.set_ylabel("Z = z / a")
-    ax.set_title("dam break: surge front")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, out / "dam_break_front.png")
+            print(f"{scene:20s} {row['scheme.name']:9s} {walls:7s} "
+                  + "  ".join(f"{k} {v:+.3f}" for k, v in shown.items()))
+        own = tomllib.loads(Path(path).read_text())["boundary"]["kind"]  # the config's walls
+        mine = {name: run for (name, walls), run in runs.items() if walls == own}
+        energy_figure(mine, out / f"{scene}_energy.png", scene)
+        snapshots(mine, out / f"{scene}_snapshots.png", f"{scene}: {Path(path).name}")
+    front_figure(fronts, out / "dam_break_front.png")
 
     for scene in SCENES:
         write_csv(out / f"{scene}.csv", [r for r in rows if r["scene"] == scene])
     dam = [r for r in rows if r["scene"] == "dam_break"]
     times = [k for k in dam[0] if k.startswith("front error")]
-    lines = markdown_table(["scheme", *(k.removeprefix("front error ") for k in times)],
-                           [[r["scheme"], *(f"{r[k]:+.1%}" if np.isfinite(r[k]) else "" for k in times)]
-                            for r in dam])
+    lines = markdown_table(["scheme", "walls", *(k.removeprefix("front error ") for k in times)],
+                           [[r["scheme"], WALLS[r["walls"]],
+                             *(f"{r[k]:+.1%}" if np.isfinite(r[k]) else "" for k in times)]
+                            for r in dam], left=2)
     tg = [r for r in rows if r["scene"] == "taylor_green_vortex"]
     lines += [""] + markdown_table(["scheme", "Taylor-Green KE(T) / KE(0)", "max pressure iterations"],
                                    [[r["scheme"], f"{r['final KE / initial KE']:.4f}",

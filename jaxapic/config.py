@@ -24,7 +24,7 @@ from .step import ADVECTION, ELASTIC_MATERIALS, MODELS
 
 # the schemes and walls the incompressible (MAC grid) model runs with
 INCOMPRESSIBLE_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
-INCOMPRESSIBLE_WALLS = ("slip", "none")
+INCOMPRESSIBLE_WALLS = ("slip", "sticky", "none")
 
 TOP_LEVEL = {
     "precision": Option("float64", "str", "dtype of the particle and grid state",
@@ -39,7 +39,8 @@ SECTIONS: dict[str, dict[str, Option]] = {
                              minimum=0.0, maximum=1.0, traced=True),
     },
     "grid": {
-        "shape": Option((64, 64), "int_vector", "nodes per axis; its length (2 or 3) is the dimension"),
+        "shape": Option((64, 64), "int_vector", "nodes per axis; its length (2 or 3) is the dimension "
+                        "(incompressible: the MAC cells lie between the nodes, shape - 1 per axis)"),
         "dx": Option(1 / 64, "float", "node spacing", positive=True),
         "origin": Option(None, "vector", "position of node 0; default all zeros"),
     },
@@ -142,8 +143,8 @@ def parse_config(raw: dict) -> Config:
                               "carries no stress; allowed: " + ", ".join(INCOMPRESSIBLE_SCHEMES))
         if walls not in INCOMPRESSIBLE_WALLS:
             raise ConfigError(f'boundary.kind = "{walls}" with physics.model = "incompressible": allowed: '
-                              '"slip" (free-slip walls, boundary.thickness solid cells) or "none" (the '
-                              "domain edge is the wall)")
+                              '"slip" (free-slip walls, boundary.thickness solid cells), "sticky" '
+                              '(no-slip walls) or "none" (the domain edge is a free-slip wall)')
     nu = values["physics"]["poisson_ratio"]
     if not -1 < nu < 0.5:
         raise ConfigError(f"physics.poisson_ratio = {nu!r}: expected a number in (-1, 0.5), open")

@@ -24,7 +24,7 @@ from .physics.stability import free_fall_speed, resolve_dt
 from .scenes import build_scene, check_initial_state
 from .schemes import SchemeParams, TransferScheme, make_scheme
 from .simulate import Run, simulate
-from .step import Params, Physics, State, initial_state, particle_bounds
+from .step import Params, Physics, State, initial_state, particle_bounds, wall_thickness
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def params_gravity(config: Config) -> tuple:
 def check_inside_walls(particles: Particles, grid: Grid, scheme: TransferScheme, boundary: Boundary,
                        source: str) -> None:
     """Incompressible runs keep the particles inside the wall layer; refuse a scene that starts in it."""
-    thickness = boundary.thickness if boundary.kind == "slip" else 0
+    thickness = wall_thickness(boundary)
     _, _, lo, hi = particle_bounds(MACGrid(grid), scheme.kernel, thickness)
     x = np.asarray(particles.x)
     outside = np.any((x < lo) | (x > hi), axis=-1)

@@ -180,6 +180,11 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
 
 
 
+def wall_thickness(boundary: Boundary) -> int:
+    """Solid cells per side of an incompressible run's walls (0: only the domain edge)."""
+    return boundary.thickness if boundary.kind in ("slip", "sticky") else 0
+
+
 def particle_bounds(mac: staggered.MACGrid, kernel, thickness: int):
     """(stencil_lo, stencil_hi, lo, hi), each (d,): the positions whose stencils fit the face grids,
     and within them the fluid region the particles are kept in (inside the wall layer)."""
@@ -194,12 +199,13 @@ def particle_bounds(mac: staggered.MACGrid, kernel, thickness: int):
 def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
     """The MAC-grid step of ``physics.model = "incompressible"``: ``step(state, params, dt)``.
 
-    Walls are free-slip (``boundary.kind = "slip"``, ``thickness`` solid cells) or just the
-    domain edge (``"none"``). Particles pushed into a wall by the advection are put back on its
-    surface (the wall's position condition); `out_of_domain` counts only those clamped because
-    their stencils would leave the grid."""
+    Walls are ``boundary.thickness`` solid cells, free-slip (``boundary.kind = "slip"``) or
+    no-slip (``"sticky"``), or just the domain edge (``"none"``, free-slip). Particles pushed into
+    a wall by the advection are put back on its surface (the wall's position condition);
+    `out_of_domain` counts only those clamped because their stencils would leave the grid."""
     mac = staggered.MACGrid(grid)
-    thickness = boundary.thickness if boundary.kind == "slip" else 0
+    thickness = wall_thickness(boundary)
+    no_slip = boundary.kind == "sticky"
     solid = fluid.solid_cells(mac, thickness)
     faces = fluid.open_faces(solid)
     fit_lo, fit_hi, lo, hi = particle_bounds(mac, scheme.kernel, thickness)
@@ -224,6 +230,7 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
         with jax.named_scope("pressure"):
             velocity, stats = fluid.project(velocity, labels, faces, mac, dt, physics.pressure_tolerance,
                                             physics.pressure_max_iterations)
+            velocity = fluid.extend_into_walls(velocity, thickness, no_slip)
         after = staggered.FaceState(before.mass, velocity)
         with jax.named_scope("g2p"):
             moved = staggered.g2p(scheme, p, before, after, mac, params.scheme, stencils)

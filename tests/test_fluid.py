@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import jaxapic
 from jaxapic import mac
 from jaxapic.cli import main
-from jaxapic.config import load_config
+from jaxapic.config import load_config, to_toml
 from jaxapic.experiment import build
 from jaxapic.gradients import gradient
 from jaxapic.physics import fluid
@@ -143,8 +143,8 @@ def experiment(config: str, *overrides: str):
 @pytest.mark.parametrize("scheme", ["pic", "apic"])
 def test_a_tank_at_rest_stays_at_rest(scheme):
     """Hydrostatic balance: 200 steps (t = 0.56) of a 12-cell-deep tank under gravity. Measured max
-    particle speed: apic 1.2e-3, pic 0.9e-3, against g t = 5.5 without the pressure (FLIP's noise
-    grows to 3e-2). The residue comes from the surface cells, where p = 0 sits half a cell above
+    particle speed: apic 1.1e-3, pic 0.9e-3, against g t = 5.5 without the pressure (FLIP's noise
+    grows to 3.1e-2). The residue comes from the surface cells, where p = 0 sits half a cell above
     the liquid."""
     run = experiment("hydrostatic_tank", f"scheme.name={scheme}").run()
     speed = np.linalg.norm(run.frames["v"], axis=-1).max()
@@ -155,8 +155,8 @@ def test_a_tank_at_rest_stays_at_rest(scheme):
 
 def test_taylor_green_apic_keeps_far_more_energy_than_pic():
     """The inviscid Taylor-Green vortex in a closed free-slip box, 32 x 32 cells, 80 steps of
-    dt = 0.0125 (t = 1). Measured KE(t) / KE(0): apic 0.67, pic 0.06 (the 64 x 64 config, 160
-    steps: apic 0.675, flip 0.722, pic_flip 0.609, rpic 0.198, pic 0.055)."""
+    dt = 0.0125 (t = 1). Measured KE(t) / KE(0): apic 0.69, pic 0.016 (the 64 x 64 config, 160
+    steps: apic 0.826, flip 0.813, pic_flip 0.768, rpic 0.357, pic 0.154)."""
     small = ["grid.shape=[33,33]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]", "scene.hi=[0.9375,0.9375]",
              "time.steps=80", "time.save_every=80"]
     kept = {}
@@ -164,8 +164,7 @@ def test_taylor_green_apic_keeps_far_more_energy_than_pic():
         d = experiment("taylor_green_vortex", f"scheme.name={scheme}", *small).run().diagnostics
         ke = d["kinetic_energy"] + d["affine_kinetic_energy"]
         kept[scheme] = ke[-1] / ke[0]
-    assert kept["apic"] > 0.5 and kept["pic"] < 0.2
-    assert kept["apic"] > 3 * kept["pic"]
+    assert kept["apic"] > 0.5 and kept["pic"] < 0.1
 
 
 def fluid_comparison():
@@ -174,18 +173,17 @@ def fluid_comparison():
 
 def test_dam_break_front_follows_martin_and_moyce():
     """configs/dam_break.toml at its resolution (128 x 64 cells, a = 24 cells, 4 particles per
-    cell, pic_flip 0.97): the surge front stays within 15% of Martin & Moyce (1952) for 1 < T < 3.
-    Measured: +8.2%, +5.5%, +3.3% at T = 1.22, 2.00, 2.55 (flip +9.7/+8.0/+6.3%, rpic +0.1/-5.8/-9.7%,
-    apic +12.7/+13.5/+15.7%, pic -3.6/-10.9/-15.8%; the free-slip floor has no friction, and the
-    near-inviscid APIC front runs ahead, towards the frictionless limit dZ/dT = 2)."""
+    cell; pic_flip 0.97, no-slip walls): the surge front stays within 15% of Martin & Moyce (1952)
+    for 1 < T < 3. Measured: +7.0%, +3.8%, +1.6% at T = 1.22, 2.00, 2.55. The other schemes
+    (experiments/fluid_comparison.py), no-slip: flip +8.4/+6.1/+4.0%, rpic -0.6/-7.1/-11.3%,
+    pic -4.8/-12.9/-18.1%, apic +12.9/+16.5/+19.7%; free-slip walls run ahead: pic_flip
+    +15.4/+14.6/+13.0%, apic +17.5/+16.0/+13.9%, pic +5.4/+3.8/+2.8%."""
     exp = experiment("dam_break", "time.steps=310")
     run = exp.run()
     lib = fluid_comparison()
-    config = {"scene": exp.config.scene.params, "physics": {"gravity": exp.config.physics.gravity}}
-    a, wall, g = lib["column_scales"](config)
-    T = run.frames["time"] * np.sqrt(2 * g / a)
-    Z = (run.frames["x"][:, :, 0].max(axis=1) - wall) / a
-    errors = lib["front_errors"](T, Z)
+    written = {"frames": run.frames, "attrs": {"config": to_toml(exp.resolved_config)}}  # as in a file
+    T, Z, reach = lib["surge_front"](written)
+    errors = lib["front_errors"](T, Z, reach)
     window = (lib["MARTIN_MOYCE"][:, 0] > 1) & (lib["MARTIN_MOYCE"][:, 0] < 3)
     assert window.sum() == 3 and np.all(np.isfinite(errors[window]))
     assert np.all(np.abs(errors[window]) < 0.15), errors

@@ -8,9 +8,10 @@ divergence-free in fluid cells,
     u <- u - D q,   L q = -dx div u      (q = dt p / (rho dx): the pressure in velocity units,
                                           D the face difference and L = -div D in grid units)
 
-with free-slip walls (u . n = 0 on solid faces, zero-flux Neumann for q) and a free surface where
-q = 0 in air cells. L is the matrix-free 5-point (7-point in 3D) Laplacian over fluid cells, in
-grid units, symmetric positive (semi)definite; it is solved by conjugate gradients with the
+with walls where u . n = 0 (zero-flux Neumann for q; free-slip or no-slip for the tangential
+velocity, `extend_into_walls`) and a free surface where q = 0 in air cells. L is the matrix-free
+5-point (7-point in 3D) Laplacian over fluid cells, in grid units, symmetric positive
+(semi)definite; it is solved by conjugate gradients with the
 Jacobi preconditioner inside ``jax.lax.custom_linear_solve``, so derivatives come from a second
 solve with the same operator (implicit differentiation), never from unrolling the iterations.
 """
@@ -68,6 +69,37 @@ def open_faces(solid: np.ndarray) -> tuple[np.ndarray, ...]:
         pad[a] = (1, 1)
         faces.append(np.pad(inner, pad))
     return tuple(faces)
+
+
+def extend_into_walls(velocity: tuple, thickness: int, no_slip: bool = False) -> tuple:
+    """The face velocity continued into the wall layer by reflection across each wall plane: odd
+    for the normal component (zero on the wall), and for the tangential ones even (free slip: no
+    shear at the wall) or, with `no_slip`, odd (zero tangential velocity on the wall). Particles
+    next to a wall then interpolate the wall condition asked for, not the zeros of closed faces
+    (which would act as a half-way no-slip drag)."""
+    if thickness == 0:
+        return velocity
+    out = []
+    for a, u in enumerate(velocity):
+        for b in range(u.ndim):
+            n = u.shape[b]
+            index = np.arange(n)
+            if b == a:  # faces 0..cells; walls at faces t and cells - t
+                cells = n - 1
+                lower, upper = index < thickness, index > cells - thickness
+                source = np.where(lower, 2 * thickness - index,
+                                  np.where(upper, 2 * (cells - thickness) - index, index))
+                sign = np.where(lower | upper, -1.0, 1.0)
+            else:  # cell rows 0..cells-1; walls between rows t-1, t and cells-t-1, cells-t
+                lower, upper = index < thickness, index >= n - thickness
+                source = np.where(lower, 2 * thickness - 1 - index,
+                                  np.where(upper, 2 * (n - thickness) - 1 - index, index))
+                sign = np.where(lower | upper, -1.0, 1.0) if no_slip else np.ones(n)
+            shape = [1] * u.ndim
+            shape[b] = n
+            u = jnp.take(u, np.clip(source, 0, n - 1), axis=b) * sign.reshape(shape).astype(u.dtype)
+        out.append(u)
+    return tuple(out)
 
 
 def label_cells(x: Float[Array, "n d"], mac: MACGrid, solid: np.ndarray) -> Int[Array, "*cells"]:
