@@ -91,12 +91,12 @@ def snapshots(runs: dict, path: Path, title: str) -> None:
     extent = (np.asarray(shape) - 1) * dx
     fig, axes = plt.subplots(len(runs), len(frames), figsize=(3.2 * len(frames) * extent[0] / extent[1] / 1.5,
                                                            2.2 * len(runs)), squeeze=False)
+    speed_max = max(float(np.linalg.norm(run["frames"]["v"], axis=-1).max()) for run in runs.values())
     for row, (name, run) in zip(axes, runs.items(), strict=True):
         x, v = run["frames"]["x"], run["frames"]["v"]
-        speed_max = max(float(np.linalg.norm(v, axis=-1).max()), 1e-12)
         for ax, i in zip(row, frames, strict=True):
             ax.scatter(x[i, :, 0], x[i, :, 1], s=0.3, c=np.linalg.norm(v[i], axis=-1), cmap="viridis",
-                       vmin=0, vmax=speed_max, rasterized=True)
+                       vmin=0, vmax=max(speed_max, 1e-12), rasterized=True)
             ax.set_xlim(0, extent[0])
             ax.set_ylim(0, extent[1])
             ax.set_aspect("equal")
@@ -105,7 +105,7 @@ def snapshots(runs: dict, path: Path, title: str) -> None:
             if name == next(iter(runs)):
                 ax.set_title(f"t = {run['frames']['time'][i]:.3f}")
         row[0].set_ylabel(name)
-    fig.suptitle(f"{title} (colour: speed)")
+    fig.suptitle(f"{title} (colour: speed, 0 to {speed_max:.3g})")
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -133,7 +133,8 @@ def front_figure(runs: dict, path: Path) -> None:
                 T, Z, reach = surge_front(run)
                 ax.plot(T, Z, linestyle=STYLES[name], lw=2, label=name)
         ax.axhline(reach, color="grey", lw=1)
-        ax.text(0.1, reach, "far wall", va="bottom", color="grey")
+        ax.text(0.98, reach, "far wall", transform=ax.get_yaxis_transform(), ha="right", va="bottom",
+                color="grey")
         ax.plot(*MARTIN_MOYCE.T, "ko", label="Martin & Moyce (1952)")
         ax.fill_between(MARTIN_MOYCE[:, 0], 0.85 * MARTIN_MOYCE[:, 1], 1.15 * MARTIN_MOYCE[:, 1], color="k",
                         alpha=0.08, label="±15%")
