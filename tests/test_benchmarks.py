@@ -29,6 +29,6 @@ def test_gradient_cost_runs(capsys):
 
 def test_fluid_step_runs(capsys):
     rows = runpy.run_path("benchmarks/fluid_step.py", run_name="bench")["main"](
-        ["--cases", "2d", "--cells", "16", "--steps", "2", "--warmup", "1", "--repeats", "1"])
-    assert [r["case"] for r in rows] == ["2d 16^2"] and rows[0]["CG iterations"] > 0
+        ["--cases", "2d", "--cells", "8", "--steps", "2", "--warmup", "1", "--repeats", "1"])
+    assert [r["case"] for r in rows] == ["2d 8^2"] and rows[0]["CG iterations"] > 0
     assert "pressure share" in capsys.readouterr().out

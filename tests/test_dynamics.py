@@ -238,7 +238,13 @@ def test_auto_dt_follows_the_cfl_number():
     assert exp.dt == pytest.approx(0.4 * exp.grid.dx / (c + 0.5))
 
 
-@pytest.mark.parametrize("path", sorted(Path("configs").glob("*.toml")), ids=lambda p: p.stem)
+# configs other tests already run (with their own overrides) are smoke-tested only by `make test-all`
+COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_green_vortex",
+           "sloshing_tank"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p
+                                  for p in sorted(Path("configs").glob("*.toml"))], ids=lambda p: p.stem)
 def test_every_config_runs_a_few_steps(path):
     exp = build(load_config(path, ["time.steps=3"]))
     run = exp.run()

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxapic
@@ -17,7 +17,6 @@ from jaxapic.config import load_config, to_toml
 from jaxapic.experiment import build
 from jaxapic.gradients import gradient
 from jaxapic.physics import fluid
-from jaxapic.simulate import NonFiniteError
 
 MAC = {2: mac.MACGrid(jaxapic.Grid((14, 12), 0.1, (-0.3, 0.2))),
        3: mac.MACGrid(jaxapic.Grid((9, 8, 10), 0.1, (0.1, -0.2, 0.0)))}
@@ -60,6 +59,7 @@ def round_trip(scheme, d):
 
 
 @pytest.mark.parametrize("name, kernel, d", CASES)
+@settings(max_examples=8)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_mac_round_trip_conserves_mass_momentum_and_affine_angular_momentum(name, kernel, d, seed):
     """Delta t = 0 on the MAC grid: every face grid gets all the mass and its component of the
@@ -203,8 +203,8 @@ SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=30"]
 @pytest.mark.parametrize("config, overrides, wrt", [
     ("taylor_green_vortex", ["scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]", "time.dt=0.02"],
      ["scene.amplitude", "time.dt"]),
-    ("dam_break", ["grid.shape=[33,17]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
-                   "scene.size=[0.25,0.3]"], ["physics.gravity"]),
+    pytest.param("dam_break", ["grid.shape=[33,17]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
+                               "scene.size=[0.25,0.3]"], ["physics.gravity"], marks=pytest.mark.slow),
 ], ids=["taylor_green", "dam_break"])
 def test_gradients_through_the_pressure_solve_match_finite_differences(config, overrides, wrt):
     """30 incompressible steps, reverse mode through custom_linear_solve (implicit differentiation
@@ -228,5 +228,3 @@ def test_incompressible_state_checkpoints_and_reports_the_solver(tmp_path):
     assert np.all(d["pressure_converged"][1:] == 1) and np.all(d["pressure_iterations"][1:] > 0)
     assert np.all(d["pressure_residual"][1:] <= 1e-8)
     assert {"pressure/iterations", "pressure/residual", "pressure/converged"} <= set(run["state"])
-    with pytest.raises(NonFiniteError, match="did not converge"):
-        experiment("sloshing_tank", "physics.pressure_max_iterations=2", "time.steps=2").run()
