@@ -18,11 +18,14 @@ raises RuntimeError). So one process can hold float32 instances or float64 insta
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import taichi as ti
 
 from .common import particle_arrays, step_constants
 
+P2G_MODES = ("atomic", "chunked")
 _RUNTIME = {"dtype": None, "generation": 0, "options": None}
 
 
@@ -54,11 +57,15 @@ class Mpm88:
         shape: grid nodes per axis, (2,); dx: node spacing; origin: position of node (0, 0).
         dt: time step; gravity: (2,); bulk_modulus: K of the fluid; thickness: wall thickness b.
         dtype: np.float32 or np.float64 (see the module docstring: one precision per process).
+        p2g: "atomic" (mpm88's way: one parallel particle loop, atomic adds into the grid) or "chunked"
+            (the particles split into `chunks` contiguous ranges, one per thread, each summed with
+            plain adds into its own copy of the grid; the grid update adds the copies up).
+        chunks: for "chunked"; default: Taichi's CPU thread count (``cpu_max_num_threads``, else all cores).
         ti_options: extra ``ti.init`` options (re-initialise Taichi if they differ from the live ones).
     """
 
     def __init__(self, x, v, C, J, mass, volume, *, shape, dx, dt, gravity, bulk_modulus, thickness=3,
-                 origin=(0.0, 0.0), dtype=np.float64, ti_options=None):
+                 origin=(0.0, 0.0), dtype=np.float64, p2g="atomic", chunks=None, ti_options=None):
         self.dtype = np.dtype(dtype)
         self.generation = init_runtime(self.dtype, **(ti_options or {}))
         k = step_constants(shape, dx, dt, gravity, bulk_modulus, thickness, origin, self.dtype)
@@ -74,11 +81,18 @@ class Mpm88:
         self.volume = ti.field(real, n)
         self.grid_mass = ti.field(real, k.shape)
         self.grid_v = ti.Vector.field(2, real, k.shape)
-        for field, values in zip((self.x, self.v, self.C, self.J, self.mass, self.volume), arrays,
-                                 strict=True):
-            field.from_numpy(values)
+        if p2g not in P2G_MODES:
+            raise ValueError(f"p2g = {p2g!r}: allowed: {', '.join(P2G_MODES)}")
+        self.p2g = p2g
+        self.chunks = 1 if p2g == "atomic" else int(chunks or (ti_options or {}).get("cpu_max_num_threads")
+                                                     or os.cpu_count() or 1)
+        part_shape = (self.chunks, *k.shape) if p2g == "chunked" else (1, 1, 1)
+        self._part_mass = ti.field(real, part_shape)
+        self._part_v = ti.Vector.field(2, real, part_shape)
+        self.mass.from_numpy(arrays[4])
+        self.volume.from_numpy(arrays[5])
+        self.load(*arrays[:4])
         self._substep = self._build_substep()
-        ti.sync()
 
     def _build_substep(self):
         """The step kernel; the constants are Python floats the closure captures, which Taichi
@@ -91,58 +105,86 @@ class Mpm88:
         hi_x, hi_y = k.hi
         dtg_x, dtg_y = k.dt_gravity
         nx, ny = k.shape
+        n, chunks, atomic = self.num, self.chunks, self.p2g == "atomic"
+        per_chunk = -(-n // chunks)
         x, v, C, J, mass, volume = self.x, self.v, self.C, self.J, self.mass, self.volume
-        grid_mass, grid_v = self.grid_mass, self.grid_v
+        grid_mass, grid_v = self.grid_mass, self.grid_v  # atomic P2G sums into these
+        part_mass, part_v = self._part_mass, self._part_v  # chunked P2G: one grid per chunk
+
+        @ti.func
+        def stencil(xp):
+            """(first node, f = X - first node, 3 x 2 weights) of the quadratic B-spline at xp."""
+            X = (xp - ti.Vector([origin_x, origin_y])) / dx
+            base = ti.floor(X - 0.5)
+            f = X - base
+            a, b, c = 1.5 - f, f - 1.0, f - 0.5
+            w = ti.Matrix.rows([0.5 * (a * a), 0.75 - b * b, 0.5 * (c * c)])
+            return ti.cast(base, ti.i32), f, w
+
+        @ti.func
+        def scatter(p, chunk):
+            """Add particle p's mass and MLS momentum to the grid (atomic) or to its chunk's grid."""
+            cell, f, w = stencil(x[p])
+            Jp = J[p]
+            tau = Jp * (bulk_modulus + neg_bulk_modulus / Jp)
+            stress = (stress_scale * volume[p]) * tau
+            m = mass[p]
+            Q = m * C[p]
+            Q[0, 0] += stress
+            Q[1, 1] += stress
+            mv = m * v[p]
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                d = (ti.Vector([i, j]) - f) * dx
+                weight = w[i, 0] * w[j, 1]
+                momentum = weight * (mv + Q @ d)
+                if ti.static(atomic):
+                    grid_v[cell + ti.Vector([i, j])] += momentum
+                    grid_mass[cell + ti.Vector([i, j])] += weight * m
+                else:  # this chunk's own grid: plain adds, no atomics
+                    node = ti.Vector([chunk, cell[0] + i, cell[1] + j])
+                    part_v[node] = part_v[node] + momentum
+                    part_mass[node] = part_mass[node] + weight * m
 
         @ti.kernel
         def substep():
-            origin = ti.Vector([origin_x, origin_y])
-            for I in ti.grouped(grid_mass):
-                grid_mass[I] = 0.0
-                grid_v[I] = ti.Vector([0.0, 0.0])
-            for p in x:  # P2G
-                X = (x[p] - origin) / dx
-                base = ti.floor(X - 0.5)
-                f = X - base
-                a, b, c = 1.5 - f, f - 1.0, f - 0.5
-                w = [0.5 * (a * a), 0.75 - b * b, 0.5 * (c * c)]
-                Jp = J[p]
-                tau = Jp * (bulk_modulus + neg_bulk_modulus / Jp)
-                stress = (stress_scale * volume[p]) * tau
-                m = mass[p]
-                Q = m * C[p]
-                Q[0, 0] += stress
-                Q[1, 1] += stress
-                mv = m * v[p]
-                cell = ti.cast(base, ti.i32)
-                for i, j in ti.static(ti.ndrange(3, 3)):
-                    d = (ti.Vector([i, j]) - f) * dx
-                    weight = w[i][0] * w[j][1]
-                    momentum = mv + Q @ d
-                    grid_v[cell + ti.Vector([i, j])] += weight * momentum
-                    grid_mass[cell + ti.Vector([i, j])] += weight * m
+            if ti.static(atomic):
+                for I in ti.grouped(grid_mass):
+                    grid_mass[I] = 0.0
+                    grid_v[I] = ti.Vector([0.0, 0.0])
+                for p in x:  # P2G, parallel with atomic adds (as mpm88)
+                    scatter(p, 0)
+            else:
+                for I in ti.grouped(part_mass):
+                    part_mass[I] = 0.0
+                    part_v[I] = ti.Vector([0.0, 0.0])
+                ti.loop_config(block_dim=1)  # one chunk per thread
+                for chunk in range(chunks):  # P2G, chunks in parallel, particles in order within one
+                    for p in range(chunk * per_chunk, ti.min((chunk + 1) * per_chunk, n)):
+                        scatter(p, chunk)
             for i, j in grid_mass:  # grid update: momentum -> velocity, gravity, walls
                 m = grid_mass[i, j]
+                momentum = grid_v[i, j]
+                if ti.static(not atomic):
+                    m = part_mass[0, i, j]
+                    momentum = part_v[0, i, j]
+                    for c in ti.static(range(1, chunks)):
+                        m += part_mass[c, i, j]
+                        momentum += part_v[c, i, j]
                 vel = ti.Vector([0.0, 0.0])
                 if m > 0:
-                    vel = grid_v[i, j] / m + ti.Vector([dtg_x, dtg_y])
+                    vel = momentum / m + ti.Vector([dtg_x, dtg_y])
                     if (i < thickness and vel[0] < 0) or (i > nx - thickness and vel[0] > 0):
                         vel[0] = 0.0
                     if (j < thickness and vel[1] < 0) or (j > ny - thickness and vel[1] > 0):
                         vel[1] = 0.0
                 grid_v[i, j] = vel
             for p in x:  # G2P, J, advection and the clamp
-                X = (x[p] - origin) / dx
-                base = ti.floor(X - 0.5)
-                f = X - base
-                a, b, c = 1.5 - f, f - 1.0, f - 0.5
-                w = [0.5 * (a * a), 0.75 - b * b, 0.5 * (c * c)]
-                cell = ti.cast(base, ti.i32)
+                cell, f, w = stencil(x[p])
                 new_v = ti.Vector([0.0, 0.0])
                 B = ti.Matrix([[0.0, 0.0], [0.0, 0.0]])
                 for i, j in ti.static(ti.ndrange(3, 3)):
                     d = (ti.Vector([i, j]) - f) * dx
-                    weight = w[i][0] * w[j][1]
+                    weight = w[i, 0] * w[j, 1]
                     node_v = grid_v[cell + ti.Vector([i, j])]
                     new_v += weight * node_v
                     B += (weight * node_v).outer_product(d)
@@ -165,6 +207,13 @@ class Mpm88:
         self._check_alive()
         for _ in range(steps):
             self._substep()
+        ti.sync()
+
+    def load(self, x, v, C, J) -> None:
+        """Set the particle state: x, v (n, 2), C (n, 2, 2), J (n,) (mass and volume stay)."""
+        self._check_alive()
+        for field, values in zip((self.x, self.v, self.C, self.J), (x, v, C, J), strict=True):
+            field.from_numpy(np.ascontiguousarray(values, self.dtype))
         ti.sync()
 
     def state(self) -> dict[str, np.ndarray]:
