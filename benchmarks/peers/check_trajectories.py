@@ -6,7 +6,7 @@ particles for the same steps in float64, and prints max |x_peer - x_jaxapic| ove
 Round-off level (< 1e-9 after 1000 steps) means the peer computes the same step.
 
     python -m benchmarks.peers.check_trajectories [--config configs/mpm88.toml] [--steps 1000]
-        [--peers taichi,warp] [--set KEY=VALUE ...]
+        [--peers taichi,taichi_chunked,warp] [--precision float64] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -23,18 +23,22 @@ from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402
 from jaxapic.simulate import simulate  # noqa: E402
 
-PEERS = ("taichi", "warp")
+PEERS = ("taichi", "taichi_chunked", "warp")
+"""taichi: mpm88's parallel particle loop with atomic adds; taichi_chunked: one particle range and
+grid copy per thread, plain adds (``taichi_mpm88.Mpm88(p2g="chunked")``); warp: Warp on the CPU."""
 
 
 def peer_class(name: str):
-    """The Mpm88 class of peer `name` ("taichi" or "warp"); imports its package."""
-    if name == "taichi":
+    """(Mpm88 class, its extra options) of peer `name` (one of PEERS); imports its package."""
+    if name in ("taichi", "taichi_chunked"):
         from .taichi_mpm88 import Mpm88
-    elif name == "warp":
+
+        return Mpm88, {"p2g": "chunked" if name == "taichi_chunked" else "atomic"}
+    if name == "warp":
         from .warp_mpm88 import Mpm88
-    else:
-        raise ValueError(f"peer {name!r}: allowed: {', '.join(PEERS)}")
-    return Mpm88
+
+        return Mpm88, {}
+    raise ValueError(f"peer {name!r}: allowed: {', '.join(PEERS)}")
 
 
 def check_experiment(exp: Experiment) -> None:
@@ -55,34 +59,35 @@ def make_peer(name: str, exp: Experiment, dtype=None, **options):
     p = exp.initial_state().particles
     dtype = np.dtype(dtype or p.x.dtype)
     params = exp.params
-    return peer_class(name)(
+    cls, defaults = peer_class(name)
+    return cls(
         np.asarray(p.x), np.asarray(p.v), np.asarray(p.C), np.asarray(p.J), np.asarray(p.mass),
         np.asarray(p.volume), shape=exp.grid.shape, dx=exp.grid.dx, origin=exp.grid.origin, dt=exp.dt,
         gravity=tuple(float(g) for g in np.asarray(params.gravity)),
         bulk_modulus=float(params.material.bulk_modulus), thickness=exp.boundary.thickness, dtype=dtype,
-        **options)
+        **{**defaults, **options})
 
 
 def trajectory_differences(config: str = "configs/mpm88.toml", steps: int = 1000, peers=PEERS,
-                           overrides=(), log=None) -> dict[str, float]:
-    """{peer: max |x_peer - x_jaxapic|} after `steps` float64 steps of `config` (with `overrides`,
-    ``--set`` items)."""
-    exp = build(load_config(config, ["precision=float64", *overrides]))
+                           overrides=(), precision: str = "float64", log=None) -> dict[str, float]:
+    """{peer: max |x_peer - x_jaxapic|} after `steps` steps of `config` (with `overrides`, ``--set``
+    items) in `precision`. Each call builds fresh peers (for Taichi: in a runtime of that precision)."""
+    exp = build(load_config(config, [f"precision={precision}", *overrides]))
     start = time.perf_counter()
     run = simulate(exp.scheme, exp.physics, exp.boundary, exp.grid, exp.particles, exp.params, exp.dt, steps,
                    check_finite=True)
     reference = np.asarray(run.particles.x)
     if log:
-        log(f"jaxapic  {steps} steps in {time.perf_counter() - start:.1f} s (compile included)")
+        log(f"{'jaxapic':15s} {steps} steps in {time.perf_counter() - start:.1f} s (compile included)")
     result = {}
     for name in peers:
         start = time.perf_counter()
-        peer = make_peer(name, exp, np.float64)
+        peer = make_peer(name, exp)
         peer.step(steps)
         x = peer.state()["x"]
         result[name] = float(np.max(np.abs(x - reference)))
         if log:
-            log(f"{name:8s} {steps} steps in {time.perf_counter() - start:.1f} s (compile included)")
+            log(f"{name:15s} {steps} steps in {time.perf_counter() - start:.1f} s (compile included)")
     return result
 
 
@@ -91,13 +96,14 @@ def main(argv=None):
     parser.add_argument("--config", default="configs/mpm88.toml")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--peers", default=",".join(PEERS))
+    parser.add_argument("--precision", default="float64", choices=("float64", "float32"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args(argv)
     peers = [p for p in args.peers.split(",") if p]
-    diffs = trajectory_differences(args.config, args.steps, peers, args.set, log=print)
-    print(f"{args.config}, float64, {args.steps} steps: max |x_peer - x_jaxapic|")
+    diffs = trajectory_differences(args.config, args.steps, peers, args.set, args.precision, log=print)
+    print(f"{args.config}, {args.precision}, {args.steps} steps: max |x_peer - x_jaxapic|")
     for name, value in diffs.items():
-        print(f"  {name:8s} {value:.3e}")
+        print(f"  {name:15s} {value:.3e}")
     return diffs
 
 

@@ -19,6 +19,7 @@ import warp as wp
 from .common import particle_arrays, step_constants
 
 DEVICE = "cpu"
+wp.config.quiet = True  # no banner and no line per module load in the benchmark's output
 
 
 @functools.cache
@@ -158,6 +159,12 @@ class Mpm88:
             p2g.launch()
             grid_update.launch()
             g2p.launch()
+        wp.synchronize_device(DEVICE)
+
+    def load(self, x, v, C, J) -> None:
+        """Set the particle state: x, v (n, 2), C (n, 2, 2), J (n,) (mass and volume stay)."""
+        for array, values in zip((self.x, self.v, self.C, self.J), (x, v, C, J), strict=True):
+            array.assign(np.ascontiguousarray(values, self.dtype))
         wp.synchronize_device(DEVICE)
 
     def state(self) -> dict[str, np.ndarray]:
