@@ -26,6 +26,7 @@ import taichi as ti
 from .common import particle_arrays, step_constants
 
 P2G_MODES = ("atomic", "chunked")
+SPLIT = 512  # loop iterations per chunk of the chunked P2G (see Mpm88._build_substep)
 _RUNTIME = {"dtype": None, "generation": 0, "options": None}
 
 
@@ -107,6 +108,7 @@ class Mpm88:
         nx, ny = k.shape
         n, chunks, atomic = self.num, self.chunks, self.p2g == "atomic"
         per_chunk = -(-n // chunks)
+        per_split = -(-per_chunk // SPLIT)
         x, v, C, J, mass, volume = self.x, self.v, self.C, self.J, self.mass, self.volume
         grid_mass, grid_v = self.grid_mass, self.grid_v  # atomic P2G sums into these
         part_mass, part_v = self._part_mass, self._part_v  # chunked P2G: one grid per chunk
@@ -157,9 +159,15 @@ class Mpm88:
                 for I in ti.grouped(part_mass):
                     part_mass[I] = 0.0
                     part_v[I] = ti.Vector([0.0, 0.0])
-                ti.loop_config(block_dim=1)  # one chunk per thread
-                for chunk in range(chunks):  # P2G, chunks in parallel, particles in order within one
-                    for p in range(chunk * per_chunk, ti.min((chunk + 1) * per_chunk, n)):
+                # P2G: chunk c is the iterations [c SPLIT, (c + 1) SPLIT), one block of block_dim = SPLIT
+                # iterations, which Taichi's CPU runtime runs on one thread in order (a loop of only
+                # `chunks` iterations would run serially: Taichi 1.7 keeps short range-fors on one thread)
+                ti.loop_config(block_dim=SPLIT)
+                for t in range(chunks * SPLIT):
+                    chunk = t // SPLIT
+                    first = chunk * per_chunk + (t % SPLIT) * per_split
+                    last = ti.min(first + per_split, ti.min((chunk + 1) * per_chunk, n))
+                    for p in range(first, last):
                         scatter(p, chunk)
             for i, j in grid_mass:  # grid update: momentum -> velocity, gravity, walls
                 m = grid_mass[i, j]

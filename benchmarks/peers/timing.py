@@ -17,6 +17,7 @@ the step itself is float32. Taichi uses every core (``taichi`` with mpm88's atom
 on one thread.
 
     python -m benchmarks.peers.timing [--sizes 8192:128,32768:256] [--repeats 5] [--steps 200]
+        [--peers taichi,taichi_chunked,warp] [--step-only]
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics 
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402
 from jaxapic.simulate import solve  # noqa: E402
+from jaxapic.step import make_step  # noqa: E402
 
 from .check_trajectories import PEERS, make_peer  # noqa: E402
 
@@ -79,6 +81,25 @@ class JaxapicRunner:
         jax.block_until_ready(self.compiled(self.state, self.exp.params, self.exp.dt))
 
 
+class BareStepRunner(JaxapicRunner):
+    """jaxapic's step alone in a ``lax.scan`` (no per-step diagnostics): what the loop's diagnostics
+    cost, for comparison; not what ``jaxapic run`` executes."""
+
+    name = "jaxapic_step_only"
+
+    def __init__(self, exp: Experiment, steps: int):
+        step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+
+        def loop(state, params, dt):
+            return jax.lax.scan(lambda s, _: (step(s, params, dt), None), state, None, steps)[0]
+
+        self.exp, self.state = exp, exp.initial_state()
+        start = time.perf_counter()
+        self.compiled = jax.jit(loop).lower(self.state, exp.params, exp.dt).compile()
+        self.compile_s = time.perf_counter() - start
+        self.run()
+
+
 class PeerRunner:
     """A peer for `steps` steps from `exp`'s initial particles; compile (first step) timed apart."""
 
@@ -102,11 +123,14 @@ def summary(values) -> dict[str, float]:
     return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
 
-def time_size(particles: int, cells: int, repeats: int = 5, steps: int = 200, peers=PEERS) -> dict:
-    """One size: {"particles", "cells", "steps", "repeats", "compile_s": {name: s},
-    "steps_per_s": {name: {median, min, max}}, "ratio": {peer: {median, min, max}} (jaxapic / peer)}."""
+def time_size(particles: int, cells: int, repeats: int = 5, steps: int = 200, peers=PEERS,
+              step_only: bool = False) -> dict:
+    """One size: {"particles", "cells", "steps", "repeats", "dt", "compile_s": {name: s},
+    "steps_per_s": {name: {median, min, max}}, "ratio": {peer: {median, min, max}} (jaxapic / peer)}.
+    With `step_only`, "jaxapic_step_only" (`BareStepRunner`) joins the rounds (no ratio)."""
     exp = mpm88_experiment(particles, cells)
-    runners = [JaxapicRunner(exp, steps)] + [PeerRunner(name, exp, steps) for name in peers]
+    runners = [JaxapicRunner(exp, steps)] + ([BareStepRunner(exp, steps)] if step_only else [])
+    runners += [PeerRunner(name, exp, steps) for name in peers]
     rates = {r.name: [] for r in runners}
     for _ in range(repeats):
         for r in runners:
@@ -123,12 +147,13 @@ def time_size(particles: int, cells: int, repeats: int = 5, steps: int = 200, pe
     }
 
 
-def time_peers(sizes=SIZES, repeats: int = 5, steps: int = 200, peers=PEERS) -> list[dict]:
+def time_peers(sizes=SIZES, repeats: int = 5, steps: int = 200, peers=PEERS,
+               step_only: bool = False) -> list[dict]:
     """`time_size` for each (particles, cells) in `sizes`, float32. Builds float32 Taichi instances:
     a float64 Taichi instance built earlier in this process is invalidated (see ``taichi_mpm88``)."""
     if repeats < 1 or steps < 1:
         raise ValueError(f"repeats = {repeats}, steps = {steps}: both must be >= 1")
-    return [time_size(n, c, repeats, steps, peers) for n, c in sizes]
+    return [time_size(n, c, repeats, steps, peers, step_only) for n, c in sizes]
 
 
 def machine() -> str:
@@ -177,9 +202,11 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--peers", default=",".join(PEERS))
+    parser.add_argument("--step-only", action="store_true",
+                        help="also time jaxapic's step alone in a lax.scan, without the loop's diagnostics")
     args = parser.parse_args(argv)
     peers = [p for p in args.peers.split(",") if p]
-    results = time_peers(args.sizes, args.repeats, args.steps, peers)
+    results = time_peers(args.sizes, args.repeats, args.steps, peers, args.step_only)
     print(f"mpm88, float32, {args.steps} steps per run, {args.repeats} interleaved rounds; {machine()}")
     print(table(results))
     return results

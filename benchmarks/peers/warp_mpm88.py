@@ -19,7 +19,7 @@ import warp as wp
 from .common import particle_arrays, step_constants
 
 DEVICE = "cpu"
-wp.config.quiet = True  # no banner and no line per module load in the benchmark's output
+wp.config.log_level = wp.LOG_WARNING  # no banner and no line per module load in the benchmark output
 
 
 @functools.cache
