@@ -5,7 +5,7 @@ with configs/mpm88.toml), one Taichi kernel per step: a parallel loop clears the
 
     P2G   per particle: quadratic B-spline stencil from X = (x - origin) / dx, base = floor(X - 0.5);
           tau = J (K + (-K) / J) (jax.grad of K (J - 1 - log J), times J), Q = m C + (-4 dt / dx^2) V tau I;
-          atomic adds of w m and w (m v + Q d) into the grid (d = x_i - x_p)
+          adds w m and w (m v + Q d) into the grid (d = x_i - x_p)
     grid  v = (m v)_i / m_i + dt g where m_i > 0 (else 0); "separate" walls: a component pointing into
           a wall (node index < b, or > n - b) is zeroed
     G2P   v_p = sum w v_i, C_p = (sum w v_i d^T) / (0.25 dx^2), J <- J (1 + dt tr C), x <- clamp(x + dt v)
@@ -14,6 +14,13 @@ Taichi has one runtime per process and its precision (``default_fp``, the type o
 global: instances of one dtype share it, and building an instance of the other dtype calls
 ``ti.reset()`` and re-initialises Taichi, which invalidates every earlier instance (using one then
 raises RuntimeError). So one process can hold float32 instances or float64 instances, not both at once.
+
+P2G comes in two forms (``p2g=``). "atomic" is mpm88's: one parallel particle loop with atomic adds.
+On the CPU, Taichi's float atomics are compare-and-swap loops and dominate the step (32768 particles:
+4.4 ms of 5.4 ms; the same loop with plain adds takes 0.67 ms). "chunked" gives each thread a
+contiguous range of particles and its own copy of the grid, summed with plain adds, and the grid
+update adds the copies; the sums then run in a different order (round-off: both stay within ~2e-14 of
+jaxapic after 1000 float64 steps).
 """
 
 from __future__ import annotations
@@ -67,6 +74,8 @@ class Mpm88:
 
     def __init__(self, x, v, C, J, mass, volume, *, shape, dx, dt, gravity, bulk_modulus, thickness=3,
                  origin=(0.0, 0.0), dtype=np.float64, p2g="atomic", chunks=None, ti_options=None):
+        if p2g not in P2G_MODES:
+            raise ValueError(f"p2g = {p2g!r}: allowed: {', '.join(P2G_MODES)}")
         self.dtype = np.dtype(dtype)
         self.generation = init_runtime(self.dtype, **(ti_options or {}))
         k = step_constants(shape, dx, dt, gravity, bulk_modulus, thickness, origin, self.dtype)
@@ -82,8 +91,6 @@ class Mpm88:
         self.volume = ti.field(real, n)
         self.grid_mass = ti.field(real, k.shape)
         self.grid_v = ti.Vector.field(2, real, k.shape)
-        if p2g not in P2G_MODES:
-            raise ValueError(f"p2g = {p2g!r}: allowed: {', '.join(P2G_MODES)}")
         self.p2g = p2g
         self.chunks = 1 if p2g == "atomic" else int(chunks or (ti_options or {}).get("cpu_max_num_threads")
                                                      or os.cpu_count() or 1)
