@@ -1,0 +1,177 @@
+"""The benchmark suite behind ``make bench``: prints its tables and writes benchmarks/results.md.
+
+    python -m benchmarks [--peers] [--repeats 5] [--out benchmarks/results.md] [--tiny]
+
+1. mpm88 (MLS-MPM, weakly compressible fluid) at (8192 particles, 128^2), (32768, 256^2) and
+   (262144, 512^2), dt in proportion to dx (the CFL number of configs/mpm88.toml), and a 3D
+   neo-Hookean block (32768 particles, 64^3): steps/s, particle-updates/s, compile time, peak RSS,
+   each case in a process of its own (``benchmarks.cases``).
+2. Every scheme x kernel at (8192, 128^2) on the same fluid (classical MPM stress for the schemes
+   other than mls_mpm), with the ratio to PIC of the same kernel and cubic / quadratic.
+3. Forward + reverse through 500 steps of mpm88 (8192, 128^2) against the forward run
+   (``benchmarks/gradient_cost.py``).
+4. With ``--peers`` (``pip install -e '.[bench]'``): the same mpm88 step written for Taichi and for
+   Warp on the CPU (``benchmarks/peers``), first checked against jaxapic's trajectory in float64
+   (max position difference after 1000 steps), then timed interleaved with jaxapic on the same
+   particles, with the ratios taken round by round.
+
+All timings are float32, medians of --repeats runs with min and max, compile time apart, with
+``block_until_ready``. ``--tiny`` runs everything at toy sizes (the smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import runpy
+import subprocess
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from benchmarks.cases import elastic_block_3d, mpm88, time_case  # noqa: E402
+from benchmarks.peers.timing import machine  # noqa: E402
+from jaxapic import KERNELS, SCHEMES  # noqa: E402
+from jaxapic.io import markdown_table, write_text  # noqa: E402
+
+FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88", 262144, 512, 8),
+                  ("elastic block 3D", 32768, 64, 10)],
+        "schemes": (8192, 128, 100), "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)],
+        "peer_steps": 200, "trajectory_steps": 1000}
+TINY = {"sizes": [("mpm88", 256, 16, 2), ("elastic block 3D", 256, 8, 2)], "schemes": (256, 16, 2),
+        "gradient": (256, 16, 4), "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
+CONFIGS = {"mpm88": ("configs/mpm88.toml", mpm88), "elastic block 3D": ("configs/falling_block.toml",
+                                                                        elastic_block_3d)}
+
+
+def rate(s: dict, digits: int = 1) -> str:
+    """"median (min, max)" of a {median, min, max} dict."""
+    return f"{s['median']:.{digits}f} ({s['min']:.{digits}f}, {s['max']:.{digits}f})"
+
+
+def in_subprocess(code: str) -> dict | list:
+    """Run python code that prints one JSON line (its last line of output) in a fresh process."""
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def sizes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
+    results = []
+    for name, particles, cells, steps in plan["sizes"]:
+        config, overrides = CONFIGS[name]
+        args = [config, "--steps", str(steps), "--repeats", str(repeats), "--json"]
+        for item in overrides(particles, cells):
+            args += ["--set", item]
+        code = f"from benchmarks.cases import main; main({args!r})"
+        results.append({"case": name, **in_subprocess(code)})
+        print(f"  {name} {particles} particles, {cells}^{len(results[-1]['grid'])}: "
+              f"{results[-1]['steps_per_s']['median']:.1f} steps/s", flush=True)
+    rows = [[r["case"], r["particles"], "×".join(map(str, r["grid"])), r["steps"], rate(r["steps_per_s"]),
+             f"{r['updates_per_s'] / 1e6:.2f}", f"{r['compile_s']:.2f}", f"{r['peak_rss_mb']:.0f}"]
+            for r in results]
+    return markdown_table(["case", "particles", "grid", "steps per run", "steps/s, median (min, max)",
+                           "M particle-updates/s", "compile s", "peak RSS MB"], rows, left=1), results
+
+
+def schemes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
+    particles, cells, steps = plan["schemes"]
+    results = {}
+    for kernel in KERNELS:
+        for name in SCHEMES:
+            if name == "mls_mpm" and kernel == "linear":
+                continue  # MLS-MPM needs a constant D_p (a config error)
+            overrides = mpm88(particles, cells) + [f"scheme.name={name}", f"scheme.kernel={kernel}"]
+            results[name, kernel] = time_case("configs/mpm88.toml", overrides, steps, repeats)
+            print(f"  {name} {kernel}: {rate(results[name, kernel]['steps_per_s'])} steps/s", flush=True)
+    rows = []
+    for (name, kernel), r in results.items():
+        s = r["steps_per_s"]
+        vs_pic = results["pic", kernel]["steps_per_s"]["median"] / s["median"]
+        cubic = ""
+        if kernel == "cubic":
+            cubic = f"{results[name, 'quadratic']['steps_per_s']['median'] / s['median']:.2f}"
+        rows.append([name, kernel, rate(s), f"{r['compile_s']:.2f}", f"{vs_pic:.2f}", cubic])
+    header = ["scheme", "kernel", "steps/s, median (min, max)", "compile s", "step time / pic's",
+              "step time / quadratic's"]
+    return markdown_table(header, rows, left=2), list(results.values())
+
+
+def gradient_table(plan, repeats: int) -> list[str]:
+    particles, cells, steps = plan["gradient"]
+    args = ["--steps", str(steps), "--repeats", str(repeats), "--checkpoints", "16"]
+    for item in mpm88(particles, cells):
+        args += ["--set", item]
+    rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](args)
+    forward = rows[0][1][1]
+    return markdown_table(["run", "compile s", "run s, median (min, max)", "vs forward", "memory MB"],
+                          [[label, f"{c:.2f}", f"{med:.3f} ({lo:.3f}, {hi:.3f})", f"{med / forward:.2f}",
+                            f"{peak / 1e6:.1f}"] for label, (c, med, lo, hi, peak) in rows], left=1)
+
+
+def peers_tables(plan, repeats: int) -> list[str]:
+    steps = plan["trajectory_steps"]
+    differences = in_subprocess(
+        "import json; from benchmarks.peers.check_trajectories import trajectory_differences; "
+        f"print(json.dumps(trajectory_differences(steps={steps})))")
+    lines = [f"Trajectory check (float64, configs/mpm88.toml, {steps} steps, same initial particles):", ""]
+    lines += markdown_table(["peer", "max position difference to jaxapic"],
+                            [[name, f"{d:.2e}"] for name, d in differences.items()], left=1)
+    results = in_subprocess(
+        "import json; from benchmarks.peers.timing import time_peers; "
+        f"print(json.dumps(time_peers({plan['peers']!r}, repeats={repeats}, steps={plan['peer_steps']})))")
+    rows = []
+    for res in results:
+        for name, s in res["steps_per_s"].items():
+            ratio = res["ratio"].get(name)
+            rows.append([res["particles"], f"{res['cells']}²", name, rate(s, 0),
+                         f"{res['compile_s'][name]:.2f}", "" if ratio is None else rate(ratio, 2)])
+    lines += ["", f"Interleaved timing (float32, {plan['peer_steps']} steps per run, {repeats} rounds):", ""]
+    lines += markdown_table(["particles", "grid", "code", "steps/s, median (min, max)", "compile s",
+                             "jaxapic / code, median (min, max)"], rows, left=3)
+    return lines
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--peers", action="store_true", help="also Taichi and Warp (the bench extra)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default="benchmarks/results.md")
+    parser.add_argument("--tiny", action="store_true", help="toy sizes: checks the suite runs")
+    args = parser.parse_args(argv)
+    plan = TINY if args.tiny else FULL
+    header = machine()
+    print(f"{header}\nfloat32; medians of {args.repeats} runs (min, max); compile time apart", flush=True)
+    lines = ["# Benchmark results", "",
+             f"`python -m benchmarks{' --peers' if args.peers else ''}` on "
+             f"{datetime.date.today().isoformat()}: {header}. float32; steps/s are medians of {args.repeats} "
+             "runs (min, max), compile time apart, each run ended with `block_until_ready`.", ""]
+    print("sizes:")
+    table, _ = sizes_table(plan, args.repeats)
+    lines += ["## Sizes (jaxapic's loop: step + per-step diagnostics)", "", *table, ""]
+    print("\n".join(table))
+    print("schemes x kernels:")
+    table, _ = schemes_table(plan, args.repeats)
+    particles, cells, steps = plan["schemes"]
+    lines += [f"## Schemes x kernels (mpm88 scene, {particles} particles, {cells}², {steps} steps per run)",
+              "", *table, ""]
+    print("\n".join(table))
+    print("gradient:")
+    table = gradient_table(plan, args.repeats)
+    particles, cells, steps = plan["gradient"]
+    lines += [f"## Forward + reverse ({particles} particles, {cells}², {steps} steps, d final KE / d params)",
+              "", *table, ""]
+    if args.peers:
+        print("peers:")
+        table = peers_tables(plan, args.repeats)
+        lines += ["## Against Taichi and Warp (CPU)", "", *table, ""]
+        print("\n".join(table))
+    write_text(args.out, lines)
+    print(f"wrote {args.out}")
+    return lines
+
+
+if __name__ == "__main__":
+    main()
