@@ -23,8 +23,15 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q -m ''
 
-bench: $(STAMP)
-	$(BIN)/python benchmarks/transfer_throughput.py
+BENCH_STAMP := $(VENV)/.installed-bench
+
+$(BENCH_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test,bench]'
+	touch $(BENCH_STAMP)
+
+# the suite of benchmarks/__main__.py with the Taichi and Warp peers: tables, benchmarks/results.md
+bench: $(BENCH_STAMP)
+	$(BIN)/python -m benchmarks --peers
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -39,10 +39,12 @@ from jaxapic.io import markdown_table, write_text  # noqa: E402
 
 FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88", 262144, 512, 8),
                   ("elastic block 3D", 32768, 64, 10)],
-        "schemes": (8192, 128, 100), "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)],
-        "peer_steps": 200, "trajectory_steps": 1000}
+        "schemes": (8192, 128, 100), "scheme_names": tuple(SCHEMES), "kernels": tuple(KERNELS),
+        "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)], "peer_steps": 200,
+        "trajectory_steps": 1000}
 TINY = {"sizes": [("mpm88", 256, 16, 2), ("elastic block 3D", 256, 8, 2)], "schemes": (256, 16, 2),
-        "gradient": (256, 16, 4), "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
+        "scheme_names": ("pic", "mls_mpm"), "kernels": ("quadratic", "cubic"), "gradient": (256, 16, 4),
+        "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
 CONFIGS = {"mpm88": ("configs/mpm88.toml", mpm88), "elastic block 3D": ("configs/falling_block.toml",
                                                                         elastic_block_3d)}
 
@@ -79,8 +81,8 @@ def sizes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
 def schemes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
     particles, cells, steps = plan["schemes"]
     results = {}
-    for kernel in KERNELS:
-        for name in SCHEMES:
+    for kernel in plan["kernels"]:
+        for name in plan["scheme_names"]:
             if name == "mls_mpm" and kernel == "linear":
                 continue  # MLS-MPM needs a constant D_p (a config error)
             overrides = mpm88(particles, cells) + [f"scheme.name={name}", f"scheme.kernel={kernel}"]
