@@ -91,7 +91,9 @@ def snapshots(runs: dict, path: Path, title: str) -> None:
     extent = (np.asarray(shape) - 1) * dx
     fig, axes = plt.subplots(len(runs), len(frames), figsize=(3.2 * len(frames) * extent[0] / extent[1] / 1.5,
                                                            2.2 * len(runs)), squeeze=False)
-    speed_max = max(float(np.linalg.norm(run["frames"]["v"], axis=-1).max()) for run in runs.values())
+    # the colour scale ends at the 99.9th percentile of all speeds: a few splash particles go far faster
+    speed_max = float(np.percentile(np.concatenate([np.linalg.norm(run["frames"]["v"], axis=-1).ravel()
+                                                    for run in runs.values()]), 99.9))
     for row, (name, run) in zip(axes, runs.items(), strict=True):
         x, v = run["frames"]["x"], run["frames"]["v"]
         for ax, i in zip(row, frames, strict=True):
@@ -105,9 +107,9 @@ def snapshots(runs: dict, path: Path, title: str) -> None:
             if name == next(iter(runs)):
                 ax.set_title(f"t = {run['frames']['time'][i]:.3f}")
         row[0].set_ylabel(name)
-    fig.suptitle(f"{title} (colour: speed, 0 to {speed_max:.3g})")
+    fig.suptitle(f"{title} (colour: speed, 0 to {speed_max:.3g}, the 99.9th percentile)")
     fig.tight_layout()
-    save_figure(fig, path)
+    save_figure(fig, path, dpi=60)
 
 
 def energy_figure(runs: dict, path: Path, title: str) -> None:
