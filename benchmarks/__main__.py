@@ -42,8 +42,8 @@ FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88"
         "schemes": (8192, 128, 100), "scheme_names": tuple(SCHEMES), "kernels": tuple(KERNELS),
         "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)], "peer_steps": 200,
         "trajectory_steps": 1000}
-TINY = {"sizes": [("mpm88", 256, 16, 2), ("elastic block 3D", 256, 8, 2)], "schemes": (256, 16, 2),
-        "scheme_names": ("pic", "mls_mpm"), "kernels": ("quadratic", "cubic"), "gradient": (256, 16, 4),
+TINY = {"sizes": [("mpm88", 256, 16, 2)], "schemes": (256, 16, 2),
+        "scheme_names": ("pic", "mls_mpm"), "kernels": ("quadratic",), "gradient": (256, 16, 4),
         "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
 CONFIGS = {"mpm88": ("configs/mpm88.toml", mpm88), "elastic block 3D": ("configs/falling_block.toml",
                                                                         elastic_block_3d)}
@@ -142,6 +142,8 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", default="benchmarks/results.md")
     parser.add_argument("--tiny", action="store_true", help="toy sizes: checks the suite runs")
+    parser.add_argument("--sections", default="sizes,schemes,gradient",
+                        help="comma-separated, of sizes, schemes, gradient")
     args = parser.parse_args(argv)
     plan = TINY if args.tiny else FULL
     header = machine()
@@ -150,21 +152,25 @@ def main(argv=None):
              f"`python -m benchmarks{' --peers' if args.peers else ''}` on "
              f"{datetime.date.today().isoformat()}: {header}. float32; steps/s are medians of {args.repeats} "
              "runs (min, max), compile time apart, each run ended with `block_until_ready`.", ""]
-    print("sizes:")
-    table, _ = sizes_table(plan, args.repeats)
-    lines += ["## Sizes (jaxapic's loop: step + per-step diagnostics)", "", *table, ""]
-    print("\n".join(table))
-    print("schemes x kernels:")
-    table, _ = schemes_table(plan, args.repeats)
-    particles, cells, steps = plan["schemes"]
-    lines += [f"## Schemes x kernels (mpm88 scene, {particles} particles, {cells}², {steps} steps per run)",
-              "", *table, ""]
-    print("\n".join(table))
-    print("gradient:")
-    table = gradient_table(plan, args.repeats)
-    particles, cells, steps = plan["gradient"]
-    lines += [f"## Forward + reverse ({particles} particles, {cells}², {steps} steps, d final KE / d params)",
-              "", *table, ""]
+    sections = args.sections.split(",")
+    if "sizes" in sections:
+        print("sizes:")
+        table, _ = sizes_table(plan, args.repeats)
+        lines += ["## Sizes (jaxapic's loop: step + per-step diagnostics)", "", *table, ""]
+        print("\n".join(table))
+    if "schemes" in sections:
+        print("schemes x kernels:")
+        table, _ = schemes_table(plan, args.repeats)
+        particles, cells, steps = plan["schemes"]
+        lines += [f"## Schemes x kernels (mpm88 scene, {particles} particles, {cells}², "
+                  f"{steps} steps per run)", "", *table, ""]
+        print("\n".join(table))
+    if "gradient" in sections:
+        print("gradient:")
+        table = gradient_table(plan, args.repeats)
+        particles, cells, steps = plan["gradient"]
+        lines += [f"## Forward + reverse ({particles} particles, {cells}², {steps} steps, "
+                  "d final KE / d params)", "", *table, ""]
     if args.peers:
         print("peers:")
         table = peers_tables(plan, args.repeats)

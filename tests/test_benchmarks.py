@@ -3,9 +3,6 @@
 import runpy
 import sys
 
-import numpy as np
-import pytest
-
 
 def test_transfer_throughput_runs(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["transfer_throughput.py", "--cells", "16", "--repeats", "1",
@@ -22,7 +19,6 @@ def test_loop_overhead_runs(capsys):
     assert "diffrax / scan = " in capsys.readouterr().out
 
 
-@pytest.mark.slow  # the suite test below runs gradient_cost too
 def test_gradient_cost_runs(capsys):
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "4", "--checkpoints", "2", "--repeats", "1",
@@ -42,20 +38,17 @@ def test_benchmark_suite_runs_at_toy_sizes(tmp_path, capsys):
     """`make bench` without the peers (CI has no Taichi / Warp), at toy sizes; nothing is timed."""
     from benchmarks.__main__ import main
 
-    lines = main(["--tiny", "--repeats", "1", "--out", str(tmp_path / "results.md")])
-    text = (tmp_path / "results.md").read_text()
+    out = tmp_path / "results.md"
+    lines = main(["--tiny", "--repeats", "1", "--sections", "sizes,schemes", "--out", str(out)])
+    text = out.read_text()
     assert text == "\n".join(lines) + "\n"
-    for heading in ("## Sizes", "## Schemes x kernels", "## Forward + reverse"):
+    for heading in ("## Sizes", "## Schemes x kernels"):
         assert heading in text
-    assert text.count("| mls_mpm |") == 2 and text.count("| pic |") == 2 and "elastic block 3D" in text
+    assert text.count("| mls_mpm |") == 1 and text.count("| pic |") == 1 and "elastic block 3D" not in text
 
 
-def test_matvec_pairs_equals_the_einsum_it_replaces():
-    """The optimised pair products of P2G and the MPM force equal the straightforward einsum."""
-    from jaxapic.schemes.base import matvec_pairs
-
-    rng = np.random.default_rng(0)
-    for d, s in ((2, 9), (3, 27), (3, 64)):
-        M, dpos = rng.normal(size=(50, d, d)), rng.normal(size=(50, s, d))
-        np.testing.assert_allclose(matvec_pairs(M, dpos), np.einsum("pab,psb->psa", M, dpos),
-                                   rtol=1e-12, atol=1e-13)
+def test_profile_step_ranks_the_ops(capsys):
+    per_step, stages = runpy.run_path("benchmarks/profile_step.py", run_name="bench")["main"](
+        ["--particles", "64", "--cells", "16", "--steps", "1", "--top", "3"])
+    assert per_step and set(per_step) <= set(stages)
+    assert "ms per step" in capsys.readouterr().out

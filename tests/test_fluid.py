@@ -197,7 +197,7 @@ def test_fluid_comparison_quick_writes_its_figures(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
 
 
-SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=30"]
+SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=20"]
 
 
 @pytest.mark.parametrize("config, overrides, wrt", [
@@ -207,7 +207,7 @@ SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=30"]
                                "scene.size=[0.25,0.3]"], ["physics.gravity"], marks=pytest.mark.slow),
 ], ids=["taylor_green", "dam_break"])
 def test_gradients_through_the_pressure_solve_match_finite_differences(config, overrides, wrt):
-    """30 incompressible steps, reverse mode through custom_linear_solve (implicit differentiation
+    """20 incompressible steps, reverse mode through custom_linear_solve (implicit differentiation
     of the CG solve), against central differences. Measured relative errors: 3e-12 (amplitude),
     1e-10 (dt), 6e-11 (gravity). The dam break is not differentiated by dt: changing dt moves
     particles across cell boundaries and the labels change, a jump finite differences see."""

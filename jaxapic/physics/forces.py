@@ -11,16 +11,17 @@ MLS-MPM (Hu et al. 2018, Eq. 16-17): the force enters P2G through the affine mom
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..grid import Grid
 from ..kernels import Kernel, Stencil
-from ..schemes.base import matvec_pairs, scatter_vectors_to_nodes
+from ..schemes.base import scatter_vectors_to_nodes
 
 
 def grid_force(st: Stencil, tau: Float[Array, "n d d"], volume: Float[Array, " n"], grid: Grid):
     """Classical MPM nodal force f_i, (*shape, d)."""
-    pair_force = -volume[:, None, None] * matvec_pairs(tau, st.grad)
+    pair_force = -volume[:, None, None] * jnp.einsum("pab,psb->psa", tau, st.grad)
     return scatter_vectors_to_nodes(st, pair_force, grid)
 
 

@@ -123,13 +123,6 @@ class GridSample:
         return self.affine_moment() / self.inertia()
 
 
-def matvec_pairs(M: Float[Array, "n a b"], d: Float[Array, "n s b"]) -> Float[Array, "n s a"]:
-    """M_p d_ip for every (particle, node) pair, as a sum of b broadcast products: XLA:CPU fuses it
-    into one elementwise loop, where the einsum "pab,psb->psa" became a slow batched dot (a third
-    of the mpm88 step at 32768 particles)."""
-    return sum(M[:, None, :, b] * d[:, :, None, b] for b in range(d.shape[-1]))
-
-
 def safe_divide(num, den):
     """num / den where den > 0, else 0, with finite gradients everywhere."""
     positive = den > 0
@@ -141,7 +134,7 @@ def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid) -> GridState:
     Q_p (n, d, d) (or None): (m v)_i = sum_p w_ip (m_p v_p + Q_p d_ip). Empty nodes get v = 0."""
     pair_momentum = mass[:, None, None] * v[:, None, :]  # (n, 1, d)
     if affine_momentum is not None:
-        pair_momentum = pair_momentum + matvec_pairs(affine_momentum, st.dpos)
+        pair_momentum = pair_momentum + jnp.einsum("pab,psb->psa", affine_momentum, st.dpos)
     pair_momentum = st.weight[..., None] * pair_momentum
     node_mass = scatter_to_nodes(st, st.weight * mass[:, None], grid)
     momentum = scatter_vectors_to_nodes(st, pair_momentum, grid)
