@@ -238,9 +238,10 @@ def test_auto_dt_follows_the_cfl_number():
     assert exp.dt == pytest.approx(0.4 * exp.grid.dx / (c + 0.5))
 
 
-# configs other tests already run (with their own overrides) are smoke-tested only by `make test-all`
+# configs other tests already run (with their own overrides), and the slowest to compile, are
+# smoke-tested only by `make test-all`
 COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_green_vortex",
-           "sloshing_tank"}
+           "sloshing_tank", "dam_break_3d"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p

@@ -35,7 +35,7 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
-SLOW_3D = ("pic", "flip", "pic_flip", "rpic")  # their 3D check_grads run in make test-all
+SLOW_3D = ("pic", "flip", "pic_flip", "rpic", "mls_mpm")  # their 3D check_grads run in make test-all
 CHECK_GRADS = [pytest.param(name, d, marks=[pytest.mark.slow] if d == 3 and name in SLOW_3D else [])
                for name in SCHEMES for d in (2, 3)]
 
@@ -82,7 +82,11 @@ def disks(*extra):
     return build(load_config("configs/colliding_disks.toml", [*SMALL_DISKS, *extra]))
 
 
-@pytest.mark.parametrize("name", list(SCHEMES))
+SLOW_RUNS = ("flip", "pic_flip", "rpic")  # pic, apic and mls_mpm in make test; every scheme in test-all
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if n in SLOW_RUNS else [])
+                                  for n in SCHEMES])
 def test_whole_run_gradient_matches_central_differences(name):
     """60 steps through the impact, float64: E, the disks' velocity and dt, error < 1e-5."""
     exp = disks(f"scheme.name={name}")

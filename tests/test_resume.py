@@ -44,7 +44,7 @@ def _datasets(path):
 
 
 @pytest.mark.parametrize("where, k, precision", [
-    ("after_checkpoint", 3, "float64"),
+    pytest.param("after_checkpoint", 3, "float64", marks=pytest.mark.slow),  # the simpler case: test-all
     ("before_checkpoint", 4, "float32"),  # the file holds rows past its last checkpoint
 ])
 def test_resume_after_kill_is_bit_identical(tmp_path, capsys, where, k, precision):
