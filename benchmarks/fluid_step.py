@@ -18,7 +18,6 @@ import time
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 
 jax.config.update("jax_enable_x64", True)
 
@@ -27,6 +26,7 @@ from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.physics import fluid  # noqa: E402
 from jaxapic.simulate import solve  # noqa: E402
+from jaxapic.step import accelerate_faces, wall_thickness  # noqa: E402
 
 CASES = {"2d": ("configs/dam_break.toml", 128), "3d": ("configs/dam_break_3d.toml", 64)}
 
@@ -58,13 +58,10 @@ def timed(f, *args, repeats: int):
 def projection_inputs(exp, state):
     """P2G, gravity and labels of `state`: what the pressure projection of its next step gets."""
     grid = mac.MACGrid(exp.grid)
-    solid = fluid.solid_cells(grid, exp.boundary.thickness)
+    solid = fluid.solid_cells(grid, wall_thickness(exp.boundary))
     faces = fluid.open_faces(solid)
     p = state.particles
-    before = mac.p2g(exp.scheme, p, grid)
-    gravity = jnp.asarray(exp.params.gravity, p.x.dtype)
-    velocity = tuple(jnp.where((m > 0) & f, u + exp.dt * gravity[a], 0.0)
-                     for a, (m, u, f) in enumerate(zip(before.mass, before.velocity, faces, strict=True)))
+    velocity = accelerate_faces(mac.p2g(exp.scheme, p, grid), faces, exp.params.gravity, exp.dt)
     return grid, faces, velocity, fluid.label_cells(p.x, grid, solid)
 
 

@@ -35,6 +35,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.physics.boundary import Boundary  # noqa: E402
+from jaxapic.step import wall_thickness  # noqa: E402
 from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
@@ -57,7 +59,7 @@ def column_scales(config: dict) -> tuple[float, float, float, float]:
     scene, grid, boundary = config["scene"], config["grid"], config["boundary"]
     a, wall = float(scene["size"][0]), float(scene["lo"][0])
     cells = grid["shape"][0] - 1
-    thickness = boundary["thickness"] if boundary["kind"] in ("slip", "sticky") else 0
+    thickness = wall_thickness(Boundary(boundary["kind"], boundary["thickness"]))
     far_wall = grid.get("origin", [0.0])[0] + (cells - thickness) * grid["dx"]
     return a, wall, float(np.linalg.norm(config["physics"]["gravity"])), (far_wall - wall) / a
 

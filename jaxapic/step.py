@@ -196,6 +196,13 @@ def particle_bounds(mac: staggered.MACGrid, kernel, thickness: int):
     return fit_lo, fit_hi, lo, hi
 
 
+def accelerate_faces(faces_state: staggered.FaceState, open_faces: tuple, gravity, dt) -> tuple:
+    """Face velocities after gravity, u_a + dt g_a, on open faces that carry mass; 0 elsewhere."""
+    return tuple(jnp.where((m > 0) & is_open, u + dt * jnp.asarray(gravity, u.dtype)[a], 0.0)
+                 for a, (m, u, is_open) in enumerate(zip(faces_state.mass, faces_state.velocity, open_faces,
+                                                         strict=True)))
+
+
 def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
     """The MAC-grid step of ``physics.model = "incompressible"``: ``step(state, params, dt)``.
 
@@ -222,10 +229,7 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
         with jax.named_scope("p2g"):
             before = staggered.p2g(scheme, p, mac, stencils)
         with jax.named_scope("grid_update"):
-            gravity = jnp.asarray(params.gravity, p.x.dtype)
-            velocity = tuple(
-                jnp.where((m > 0) & is_open, u + dt * gravity[a], 0.0)
-                for a, (m, u, is_open) in enumerate(zip(before.mass, before.velocity, faces, strict=True)))
+            velocity = accelerate_faces(before, faces, params.gravity, dt)
             labels = fluid.label_cells(p.x, mac, solid)
         with jax.named_scope("pressure"):
             velocity, stats = fluid.project(velocity, labels, faces, mac, dt, physics.pressure_tolerance,

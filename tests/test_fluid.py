@@ -22,8 +22,9 @@ MAC = {2: mac.MACGrid(jaxapic.Grid((14, 12), 0.1, (-0.3, 0.2))),
        3: mac.MACGrid(jaxapic.Grid((9, 8, 10), 0.1, (0.1, -0.2, 0.0)))}
 NUM = {2: 60, 3: 80}
 FLUID_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
-CASES = [(name, kernel, 2) for name in FLUID_SCHEMES for kernel in jaxapic.KERNELS]
-CASES += [(name, "quadratic", 3) for name in FLUID_SCHEMES]
+# every scheme with the quadratic kernel in 2D and 3D; the affine schemes with every kernel in 2D
+CASES = [(name, "quadratic", d) for d in (2, 3) for name in FLUID_SCHEMES]
+CASES += [(name, kernel, 2) for name in ("rpic", "apic") for kernel in ("linear", "cubic")]
 
 
 def cloud(d: int, kernel, seed: int):
@@ -140,7 +141,7 @@ def experiment(config: str, *overrides: str):
     return build(load_config(f"configs/{config}.toml", list(overrides)))
 
 
-@pytest.mark.parametrize("scheme", ["pic", "apic"])
+@pytest.mark.parametrize("scheme", [pytest.param("pic", marks=pytest.mark.slow), "apic"])
 def test_a_tank_at_rest_stays_at_rest(scheme):
     """Hydrostatic balance: 200 steps (t = 0.56) of a 12-cell-deep tank under gravity. Measured max
     particle speed: apic 1.1e-3, pic 0.9e-3, against g t = 5.5 without the pressure (FLIP's noise

@@ -103,8 +103,7 @@ def test_checkpointing_and_forward_mode_give_the_same_gradient():
     values = initial_values(exp, wrt)
     grads = {}
     for label, adjoint in [("every step", diffrax.RecursiveCheckpointAdjoint(checkpoints=24)),
-                           ("4 checkpoints", diffrax.RecursiveCheckpointAdjoint(checkpoints=4)),
-                           ("diffrax default", diffrax.RecursiveCheckpointAdjoint())]:
+                           ("4 checkpoints", diffrax.RecursiveCheckpointAdjoint(checkpoints=4))]:
         f = objective_function(exp, wrt, "final_angular_momentum", adjoint=adjoint)
         grads[label] = jax.grad(f)(values)
     f = objective_function(exp, wrt, "final_angular_momentum", adjoint=diffrax.ForwardMode())

@@ -35,6 +35,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics in float64
 
+from benchmarks.cases import mpm88  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402
 from jaxapic.simulate import solve  # noqa: E402
@@ -43,15 +44,7 @@ from jaxapic.step import make_step  # noqa: E402
 from .check_trajectories import PEERS, make_peer  # noqa: E402
 
 SIZES = ((8192, 128), (32768, 256))
-BASE_DX, BASE_DT = 1.0 / 128, 2e-4
-
-
-def mpm88_overrides(particles: int, cells: int, precision: str = "float32") -> list[str]:
-    """``--set`` items that scale configs/mpm88.toml to `particles` on a cells x cells grid."""
-    dx = 1.0 / cells
-    dt = BASE_DT * dx / BASE_DX  # the CFL number of configs/mpm88.toml at every size
-    return [f"precision={precision}", f"grid.shape=[{cells},{cells}]", f"grid.dx={dx!r}", f"time.dt={dt!r}",
-            f"scene.count={particles}", f"scene.particle_volume={(dx / 2) ** 2!r}"]
+mpm88_overrides = mpm88  # the scaled configs/mpm88.toml of the whole benchmark suite
 
 
 def mpm88_experiment(particles: int, cells: int, precision: str = "float32",
