@@ -3,7 +3,10 @@
 import runpy
 import sys
 
+import pytest
 
+
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_transfer_throughput_runs(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["transfer_throughput.py", "--cells", "16", "--repeats", "1",
                                       "--precision", "float64"])
@@ -12,6 +15,7 @@ def test_transfer_throughput_runs(monkeypatch, capsys):
     assert out.count("\n") == 2 + 5 * 3  # header lines + 5 schemes x 3 kernels
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_loop_overhead_runs(capsys):
     runpy.run_path("benchmarks/loop_overhead.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "3", "--repeats", "1", "--set", "grid.shape=[16,16]",
@@ -27,6 +31,7 @@ def test_gradient_cost_runs(capsys):
     assert "memory MB" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_fluid_step_runs(capsys):
     rows = runpy.run_path("benchmarks/fluid_step.py", run_name="bench")["main"](
         ["--cases", "2d", "--cells", "8", "--steps", "2", "--warmup", "1", "--repeats", "1"])

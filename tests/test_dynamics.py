@@ -179,6 +179,7 @@ def test_same_config_and_seed_give_identical_files(tmp_path):
                 np.testing.assert_array_equal(a[group][name][()], b[group][name][()])
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_mpm88_float32_agrees_with_float64():
     runs = {p: experiment("mpm88", f"precision={p}", "time.steps=100").run() for p in ("float32", "float64")}
     x32, x64 = (runs[p].frames["x"][-1] for p in ("float32", "float64"))
@@ -241,7 +242,7 @@ def test_auto_dt_follows_the_cfl_number():
 # configs other tests already run (with their own overrides), and the slowest to compile, are
 # smoke-tested only by `make test-all`
 COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_green_vortex",
-           "sloshing_tank", "dam_break_3d"}
+           "sloshing_tank", "dam_break_3d", "drop"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p

@@ -219,6 +219,7 @@ def test_gradients_through_the_pressure_solve_match_finite_differences(config, o
         assert result.relative_error[key] < 1e-6, (key, result.relative_error[key])
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_incompressible_state_checkpoints_and_reports_the_solver(tmp_path):
     """The pressure stats are part of the State (checkpointed, restored) and of the output file."""
     out = tmp_path / "r.h5"

@@ -245,6 +245,7 @@ def test_inverse_youngs_modulus_converges_at_full_resolution(tmp_path):
     assert history[-1]["relative error"] < 0.01 and history[-1]["iteration"] <= 200
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_transfer_jacobian_keeps_the_modes_each_scheme_represents(tmp_path):
     """Eigenvalues 1 of one round trip: PIC keeps the d translations, RPIC adds the rotation, APIC
     all d + d^2 affine modes, FLIP every particle velocity (n d)."""
@@ -259,6 +260,7 @@ def test_transfer_jacobian_keeps_the_modes_each_scheme_represents(tmp_path):
     assert trace["pic"] < trace["rpic"] < trace["apic"]
 
 
+@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_optimized_initial_velocity_is_the_ballistic_answer(tmp_path):
     result = _experiment("optimize_initial_velocity")["main"](["--out", str(tmp_path), "--steps", "120"])
     assert result["distance"] < 1e-10
