@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .grid import Grid
+from .diagnostics import grid_kinetic_energy
+from .grid import Grid, GridState
 from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil
 from .particles import Particles
 from .schemes.base import (
@@ -28,7 +29,6 @@ from .schemes.base import (
     SchemeParams,
     TransferScheme,
     gather_from_nodes,
-    interpolate,
     p2g_scatter,
 )
 
@@ -66,11 +66,6 @@ class MACGrid:
     def face_grids(self) -> tuple[Grid, ...]:
         return tuple(self.face_grid(a) for a in range(self.ndim))
 
-    def cell_centres(self, dtype=None) -> Float[Array, "*cells d"]:
-        """Positions of the cell centres, (*cells, d)."""
-        centre = tuple(o + 0.5 * self.dx for o in self.grid.origin)
-        return Grid(self.cells, self.dx, centre).node_positions(dtype)
-
     def stencils(self, x: Float[Array, "n d"], kernel: Kernel) -> tuple[Stencil, ...]:
         """One stencil per velocity component, on that component's faces."""
         return tuple(stencil(x, g, kernel) for g in self.face_grids)
@@ -97,9 +92,8 @@ class FaceState(eqx.Module):
     velocity: tuple
 
     def kinetic_energy(self) -> Float[Array, ""]:
-        """sum_a sum_i 1/2 m_ia u_ia^2, accumulated in float64 when x64 is enabled."""
-        wide = jnp.result_type(float)
-        return sum(0.5 * jnp.sum(m.astype(wide) * u.astype(wide) ** 2)
+        """sum_a sum_i 1/2 m_ia u_ia^2 (``diagnostics.grid_kinetic_energy`` of each component)."""
+        return sum(grid_kinetic_energy(GridState(m, u[..., None]))
                    for m, u in zip(self.mass, self.velocity, strict=True))
 
 
@@ -135,5 +129,5 @@ def g2p(scheme: TransferScheme, particles: Particles, before: FaceState, after: 
 
 def interpolate_velocity(velocity: tuple, x: Float[Array, "n d"], mac: MACGrid, kernel: Kernel):
     """The face velocity field at positions x, (n, d): component a interpolated from its faces."""
-    return jnp.stack([interpolate(st, gather_from_nodes(u[..., None], st))[:, 0]
-                      for st, u in zip(mac.stencils(x, kernel), velocity, strict=True)], axis=-1)
+    return GridSample([(st, gather_from_nodes(u[..., None], st), None)
+                       for st, u in zip(mac.stencils(x, kernel), velocity, strict=True)]).velocity()

@@ -79,7 +79,8 @@ class GridSample:
     their own nodes (collocated: one block of d components; MAC: d blocks of one component).
 
     `blocks` is a list of (stencil, after, before): the stencil of the block's nodes and the node
-    values of its k components gathered there, (n, s, k), after and before the grid update.
+    values of its k components gathered there, (n, s, k), after and before the grid update
+    (`before` may be None where only the updated field is read: it is needed by `change` alone).
     """
 
     def __init__(self, blocks):
