@@ -6,9 +6,11 @@
                      (the weakly compressible fluid of the mpm88 example; J is tracked per particle)
 
 Energies are per unit initial volume; the Kirchhoff stress is tau = P F^T = dpsi/dF F^T (elastic)
-or J dpsi/dJ I (fluid). The rotation R of the polar decomposition F = R S comes from a scaled
-Newton iteration (Higham 1986), not an SVD, so values and derivatives stay finite at F = I and at
-repeated singular values, where SVD derivatives divide by sigma_i - sigma_j.
+or J dpsi/dJ I (fluid). R is the closest proper rotation to F (det R = +1 also for inverted F,
+det F < 0; Irving et al. 2004), in 2D by a closed form, in 3D as the top eigenvector of Horn's 4x4
+quaternion matrix (Horn 1987) with a custom JVP, not an SVD, so values and derivatives stay finite
+at F = I, at repeated singular values (where SVD derivatives divide by sigma_i - sigma_j) and at
+det F = 0. J = det F by cofactor expansion (`determinant`).
 """
 
 from __future__ import annotations
@@ -21,36 +23,110 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-POLAR_ITERATIONS = 12
+ROTATION_SQUARINGS = 14  # power 2^14 of the shifted Horn matrix; see closest_rotation_3d
 
 
 def lame_parameters(youngs_modulus, poisson_ratio):
-    """(mu, lambda) from Young's modulus E and Poisson's ratio nu."""
+    """(mu, lambda) from Young's modulus E and Poisson's ratio nu (3D / plane strain)."""
     mu = youngs_modulus / (2 * (1 + poisson_ratio))
     lam = youngs_modulus * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
     return mu, lam
 
 
-def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
-    """R of the polar decomposition F = R S (R a rotation for det F > 0).
+def determinant(F: Float[Array, "d d"]) -> Float[Array, ""]:
+    """det F by cofactor expansion: a polynomial, so every derivative is finite (the gradient is the
+    cofactor matrix, also at det F = 0) and no LU factorisation runs per particle."""
+    if F.shape[-1] == 2:
+        return F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+    return jnp.dot(F[0], jnp.cross(F[1], F[2]))
 
-    2D: closed form, R = rotation by the angle of (F00 + F11, F10 - F01). 3D: the scaled Newton
-    iteration X <- (g X + X^-T / g) / 2, g = (|X^-1| / |X|)^(1/2) (Frobenius norms; Higham 1986),
-    which converges quadratically for det F != 0. Both are smooth at F = I and at repeated
-    singular values."""
+
+def _cross_matrix(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """[w]_x, the skew matrix with [w]_x v = w x v."""
+    zero = jnp.zeros_like(w[0])
+    return jnp.stack([jnp.stack([zero, -w[2], w[1]]), jnp.stack([w[2], zero, -w[0]]),
+                      jnp.stack([-w[1], w[0], zero])])
+
+
+def _axial(X: Float[Array, "3 3"]) -> Float[Array, "3"]:
+    """w with X = [w]_x for skew X."""
+    return jnp.stack([X[2, 1], X[0, 2], X[1, 0]])
+
+
+def _horn_matrix(F: Float[Array, "3 3"]) -> Float[Array, "4 4"]:
+    """The symmetric K with q^T K q = tr(R(q)^T F) for quaternions q = (w, x, y, z) (Horn 1987)."""
+    (a, b, c), (d, e, f), (g, h, i) = F
+    return jnp.stack([jnp.stack([a + e + i, h - f, c - g, d - b]),
+                      jnp.stack([h - f, a - e - i, b + d, c + g]),
+                      jnp.stack([c - g, b + d, e - a - i, f + h]),
+                      jnp.stack([d - b, c + g, f + h, i - a - e])])
+
+
+def _quaternion_rotation(q: Float[Array, "4"]) -> Float[Array, "3 3"]:
+    """The rotation of the unit quaternion q = (w, x, y, z)."""
+    w, x, y, z = q
+    return jnp.stack([jnp.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+                      jnp.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)]),
+                      jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z])])
+
+
+@jax.custom_jvp
+def closest_rotation_3d(F: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """The proper rotation R maximising tr(R^T F) (F = U S V^T with the smallest singular value's
+    sign flipped when det F < 0, R = U V^T, det U = det V = +1; Irving et al. 2004).
+
+    Branch-free (Horn 1987): R = R(q) for the top eigenvector q of the 4x4 Horn matrix K(F), whose
+    eigenvalues are sigma_1 + sigma_2 + sigma_3, sigma_1 - sigma_2 - sigma_3, ... over the signed
+    singular values. With F scaled to |F| = 1, B = K + I has the top eigenvalue largest in
+    magnitude (the shift 1 exceeds |sigma_3| <= 1 / sqrt(3) by a margin, which keeps the bottom
+    eigenvalue away even for F = -I); squaring B `ROTATION_SQUARINGS` times (normalised
+    by its trace) leaves B ~ q q^T, and its column of largest diagonal gives q. A unit quaternion
+    always gives a proper rotation; where the closest one is not unique (inverted, two equal
+    smallest |sigma|) it returns one of them. Derivatives: the custom JVP below."""
+    norm = jnp.sqrt(jnp.sum(F * F))
+    B = _horn_matrix(F / jnp.where(norm > 0, norm, 1)) + jnp.eye(4, dtype=F.dtype)
+
+    def square(_, B):  # B B entry by entry: under vmap, elementwise over particles (XLA's batched
+        # dot and broadcast-sum are 20x and 4x slower for 4x4 blocks on CPU)
+        rows = [[sum(B[i, k] * B[k, j] for k in range(4)) for j in range(4)] for i in range(4)]
+        B = jnp.stack([jnp.stack(row) for row in rows])
+        return B / jnp.trace(B)
+
+    B = jax.lax.fori_loop(0, ROTATION_SQUARINGS, square, B, unroll=True)
+    q = B[:, jnp.argmax(jnp.diagonal(B))]
+    return _quaternion_rotation(q / jnp.linalg.norm(q))
+
+
+@closest_rotation_3d.defjvp
+def _closest_rotation_3d_jvp(primals, tangents):
+    """R^T dR = [w]_x with ((tr S) I - S) w = axial(A - A^T), S = R^T F, A = R^T dF: the tangent of
+    R^T F = S symmetric, by [w]_x S + S [w]_x = [((tr S) I - S) w]_x. (tr S) I - S is positive
+    semidefinite, singular only where R is not unique; there w = 0."""
+    (F,), (dF,) = primals, tangents
+    R = closest_rotation_3d(F)
+    S = R.T @ F
+    M = jnp.trace(S) * jnp.eye(3, dtype=F.dtype) - 0.5 * (S + S.T)
+    cofactor_M = jnp.stack([jnp.cross(M[1], M[2]), jnp.cross(M[2], M[0]), jnp.cross(M[0], M[1])])
+    det_M = jnp.dot(M[0], cofactor_M[0])
+    singular = det_M <= jnp.finfo(F.dtype).eps * jnp.trace(M) ** 3
+    A = R.T @ dF
+    w = cofactor_M.T @ _axial(A - A.T) / jnp.where(singular, 1, det_M)
+    return R, R @ _cross_matrix(jnp.where(singular, 0, w))
+
+
+def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
+    """The closest proper rotation R to F (det R = +1, F = R S with S symmetric; for det F < 0, S has
+    one negative eigenvalue, the smallest in magnitude). Finite, with finite derivatives, at F = I,
+    repeated singular values and det F = 0; differentiable wherever R is unique.
+
+    2D: closed form, R = rotation by the angle of (F00 + F11, F10 - F01). 3D: `closest_rotation_3d`."""
     if F.shape[-1] == 2:
         c, s = F[0, 0] + F[1, 1], F[1, 0] - F[0, 1]
         degenerate = c * c + s * s == 0  # F = [[a, b], [b, -a]]: any rotation is closest; take I
         norm = jnp.sqrt(jnp.where(degenerate, 1.0, c * c + s * s))
         c, s = jnp.where(degenerate, 1.0, c / norm), jnp.where(degenerate, 0.0, s / norm)
         return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
-
-    def body(_, X):
-        Xinv_T = jnp.linalg.inv(X).T
-        g = jnp.sqrt(jnp.linalg.norm(Xinv_T) / jnp.linalg.norm(X))
-        return 0.5 * (g * X + Xinv_T / g)
-
-    return jax.lax.fori_loop(0, POLAR_ITERATIONS, body, F)
+    return closest_rotation_3d(F)
 
 
 class MaterialParams(eqx.Module):
@@ -89,22 +165,27 @@ class Material:
 
 @dataclass(frozen=True)
 class FixedCorotated(Material):
+    """psi = mu |F - R|^2 + lambda/2 (J - 1)^2 with R the closest proper rotation: defined for every
+    F, inverted (det F <= 0) included, where it pushes back towards det F = 1."""
+
     name = "fixed_corotated"
 
     def energy_density(self, F, J, params):
         mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
         R = polar_rotation(F)
-        det = jnp.linalg.det(F)
-        return mu * jnp.sum((F - R) ** 2) + 0.5 * lam * (det - 1) ** 2
+        return mu * jnp.sum((F - R) ** 2) + 0.5 * lam * (determinant(F) - 1) ** 2
 
 
 @dataclass(frozen=True)
 class NeoHookean(Material):
+    """psi = mu/2 (tr F^T F - d) - mu log J + lambda/2 (log J)^2: undefined (NaN) for det F <= 0, so
+    an inverted particle poisons the run; use fixed_corotated where inversion can happen."""
+
     name = "neo_hookean"
 
     def energy_density(self, F, J, params):
         mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
-        log_det = jnp.log(jnp.linalg.det(F))
+        log_det = jnp.log(determinant(F))
         return 0.5 * mu * (jnp.sum(F * F) - F.shape[-1]) - mu * log_det + 0.5 * lam * log_det**2
 
 
