@@ -2,10 +2,12 @@
 
 Particle angular momentum about the origin counts the affine part (Jiang et al. 2015, Sec. 5.3):
 
-    L = sum_p m_p x_p x v_p + m_p eps:(C_p D_p)^T      (2D: m_p (x v_y - y v_x + B_yx - B_xy))
+    L = sum_p m_p x_p x v_p + m_p eps:B_p^T,  B_p = C_p D_p   (2D: m_p (x v_y - y v_x + B_yx - B_xy))
 
 and the particle kinetic energy splits into 1/2 m_p |v_p|^2 and the affine part
-1/2 m_p tr(C_p D_p C_p^T). Sums are accumulated in float64 when x64 is enabled, whatever the
+1/2 m_p tr(C_p D_p C_p^T), with the D_p of the stencil C_p was fitted on: the carried
+``Particles.B`` where present (the linear kernel, whose D_p depends on the position), else D_p at
+the current positions. Sums are accumulated in float64 when x64 is enabled, whatever the
 dtype of the state.
 """
 
@@ -28,12 +30,16 @@ def _wide(a):
 def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel,
                          inertia: Float[Array, "n d d"] | None = None) -> dict[str, Array]:
     """Totals over particles: mass (), linear_momentum (d,), angular_momentum (2D () / 3D (3,)),
-    kinetic_energy (), affine_kinetic_energy (). D_p comes from `kernel` at the positions on
-    `grid`, or from `inertia`, its diagonal per velocity component (row a; ``MACGrid.inertia_rows``)."""
-    if inertia is None:
-        inertia = inertia_diagonal(particles.x, grid, kernel)[:, None, :]  # the same for every row
+    kinetic_energy (), affine_kinetic_energy (). B_p = C_p D_p is ``particles.B`` where carried;
+    else D_p comes from `kernel` at the positions on `grid`, or from `inertia`, its diagonal per
+    velocity component (row a; ``MACGrid.inertia_rows``)."""
     x, v, m, C = (_wide(a) for a in (particles.x, particles.v, particles.mass, particles.C))
-    B = C * _wide(inertia)  # C_p D_p with D_p diagonal per row
+    if particles.B is not None:
+        B = _wide(particles.B)
+    else:
+        if inertia is None:
+            inertia = inertia_diagonal(particles.x, grid, kernel)[:, None, :]  # the same for every row
+        B = C * _wide(inertia)  # C_p D_p with D_p diagonal per row
     m_ = m[:, None] if grid.ndim == 3 else m
     return {
         "mass": jnp.sum(m),

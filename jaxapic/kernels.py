@@ -9,7 +9,9 @@ Because the kernels are tensor products, the APIC inertia-like tensor
 ``D_p = sum_i w_ip d_ip d_ip^T`` is diagonal: dx^2/4 I (quadratic), dx^2/3 I (cubic) and
 ``diag(f_a (1 - f_a)) dx^2`` for the linear kernel, where f_a is the particle's fractional
 position in its cell -- singular on grid lines, so APIC with the linear kernel uses the gradient
-form C_p = sum_i v_i (grad w_ip)^T, which equals B_p D_p^-1 wherever D_p is invertible.
+form C_p = sum_i v_i (grad w_ip)^T, which equals B_p D_p^-1 wherever D_p is invertible. Per axis
+w_ip d_ip / D_p = grad w_ip for the (multi)linear kernel, so P2G applies the B_p = C_p D_p that
+particles carry between steps as B_p grad w_ip and never divides (``Particles.B``).
 """
 
 from __future__ import annotations

@@ -7,7 +7,9 @@ stencils, scatters and gathers of the collocated grid carry over unchanged: P2G 
 m_p (v_pa + c_pa . d_iap) to component a's faces with its own stencil, and G2P hands every
 scheme a `GridSample` with one block per component (Jiang et al. 2015, Sec. 6: c_pa =
 sum_i grad w_iap v~_ia for the multilinear kernel, B_p D_p^-1 row by row for quadratic and cubic,
-the smooth-kernel MAC APIC of Ding, Shinar & Schroeder 2020).
+the smooth-kernel MAC APIC of Ding, Shinar & Schroeder 2020). With the multilinear kernel the
+particles carry row a of B_p = C_p D_p from component a's fit and P2G applies it as
+b_pa . grad w_iap, as on the collocated grid (``Particles.B``).
 """
 
 from __future__ import annotations
@@ -91,22 +93,25 @@ class FaceState(eqx.Module):
     mass: tuple
     velocity: tuple
 
-    def kinetic_energy(self) -> Float[Array, ""]:
-        """sum_a sum_i 1/2 m_ia u_ia^2 (``diagnostics.grid_kinetic_energy`` of each component)."""
-        return sum(grid_kinetic_energy(GridState(m, u[..., None]))
-                   for m, u in zip(self.mass, self.velocity, strict=True))
+    def kinetic_energy(self, open_faces: tuple | None = None) -> Float[Array, ""]:
+        """sum_a sum_i 1/2 m_ia u_ia^2 (``diagnostics.grid_kinetic_energy`` of each component), over
+        the faces where `open_faces` (static bool masks, one per face grid: ``fluid.open_faces``)
+        is set when given: the ghost values reflected into the wall layer are not the liquid's."""
+        masks = (True,) * len(self.mass) if open_faces is None else open_faces
+        return sum(grid_kinetic_energy(GridState(jnp.where(is_open, m, 0), u[..., None]))
+                   for m, u, is_open in zip(self.mass, self.velocity, masks, strict=True))
 
 
 def p2g(scheme: TransferScheme, particles: Particles, mac: MACGrid,
         stencils: tuple[Stencil, ...] | None = None) -> FaceState:
     """Particle-to-face transfer: per component a, (m u)_ia = sum_p w_iap (m_p v_pa + (Q_p d_iap)_a)
-    with Q_p the scheme's affine momentum (``TransferScheme.affine_momentum``)."""
+    + (M_p grad w_iap)_a with the scheme's affine momenta (``TransferScheme.affine_momenta``)."""
     with jax.named_scope(f"{scheme.name}_mac_p2g"):
         stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
-        affine = scheme.affine_momentum(particles)
+        affine, moment = scheme.affine_momenta(particles)
+        row = lambda Q, a: None if Q is None else Q[:, a:a + 1, :]  # noqa: E731
         faces = [
-            p2g_scatter(st, particles.mass, particles.v[:, a:a + 1],
-                        None if affine is None else affine[:, a:a + 1, :], g)
+            p2g_scatter(st, particles.mass, particles.v[:, a:a + 1], row(affine, a), g, row(moment, a))
             for a, (st, g) in enumerate(zip(stencils, mac.face_grids, strict=True))
         ]
         return FaceState(tuple(f.mass for f in faces), tuple(f.velocity[..., 0] for f in faces))
@@ -120,11 +125,11 @@ def face_sample(stencils: tuple[Stencil, ...], before: FaceState, after: FaceSta
 
 def g2p(scheme: TransferScheme, particles: Particles, before: FaceState, after: FaceState, mac: MACGrid,
         params: SchemeParams | None = None, stencils: tuple[Stencil, ...] | None = None) -> Particles:
-    """Face-to-particle transfer with the scheme's own G2P rule: new v (n, d) and C (n, d, d)."""
+    """Face-to-particle transfer with the scheme's own G2P rule: new v (n, d) and C (n, d, d) (and B,
+    ``TransferScheme.g2p_sample``)."""
     with jax.named_scope(f"{scheme.name}_mac_g2p"):
         stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
-        v, C = scheme.g2p_velocity(particles, face_sample(stencils, before, after), params or SchemeParams())
-        return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
+        return scheme.g2p_sample(particles, face_sample(stencils, before, after), params)
 
 
 def interpolate_velocity(velocity: tuple, x: Float[Array, "n d"], mac: MACGrid, kernel: Kernel):

@@ -7,6 +7,7 @@ jitter, so the particle count never depends on the random seed (fixed shapes, on
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -27,7 +28,13 @@ class Particles(eqx.Module):
         C: affine velocity matrices, (n, d, d), 1/time. APIC's C_p; RPIC keeps its angular velocity
             as the skew part (C = [omega]_x); zero for PIC and FLIP.
         F: deformation gradients, (n, d, d), dimensionless (identity at rest).
-        J: volume ratios det F (or the tracked J of weakly compressible fluids), (n,).
+        J: volume ratios det F (the tracked J, J <- (1 + dt tr grad v) J, for the weakly
+            compressible fluid, whose material reads J alone), (n,).
+        B: C_p D_p, (n, d, d), length^2/time, with the D_p of the stencil C_p was fitted on (row a:
+            component a's stencil on the MAC grid), carried between steps by the affine schemes
+            with the linear kernel, whose D_p depends on the position (Jiang et al. 2015, Sec. 5.3);
+            P2G applies it as B_p grad w_ip. None otherwise, and None in a new state: `initial_state`
+            fills it from C at the current positions (``TransferScheme.with_moment``).
     """
 
     x: Float[Array, "n d"]
@@ -37,6 +44,7 @@ class Particles(eqx.Module):
     C: Float[Array, "n d d"]
     F: Float[Array, "n d d"]
     J: Float[Array, " n"]
+    B: Float[Array, "n d d"] | None = None
 
     @property
     def num(self) -> int:
@@ -45,6 +53,10 @@ class Particles(eqx.Module):
     @property
     def ndim(self) -> int:
         return self.x.shape[1]
+
+    def replace(self, **fields) -> Particles:
+        """A copy with the given fields replaced (None fields, such as an absent B, included)."""
+        return dataclasses.replace(self, **fields)
 
 
 def make_particles(x, v=None, mass=None, volume=None, C=None, F=None, J=None, dtype=None):

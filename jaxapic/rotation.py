@@ -1,4 +1,5 @@
-"""Cross products and angular velocities in 2D and 3D: the one place the code branches on d.
+"""Cross products, angular velocities and determinants in 2D and 3D: the one place the code branches
+on d.
 
 In 2D an angular quantity is a scalar (the z component); in 3D a 3-vector. With the matrix
 convention B = sum_i w_ip v_i d_ip^T used throughout (B[a, b] = v_a d_b),
@@ -49,3 +50,11 @@ def rotational_inertia(inertia: Float[Array, "... d d"]) -> Float[Array, "..."]:
     D = inertia
     return jnp.stack([D[..., 1, 2] + D[..., 2, 1], D[..., 0, 2] + D[..., 2, 0],
                       D[..., 0, 1] + D[..., 1, 0]], -1)
+
+
+def determinant(M: Float[Array, "... d d"]) -> Float[Array, "..."]:
+    """det M by cofactor expansion (2D ad - bc, 3D the triple product of the rows): polynomial, so
+    its derivatives stay finite where M is singular (unlike the LU solve of jnp.linalg.det's)."""
+    if M.shape[-1] == 2:
+        return M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+    return jnp.sum(M[..., 0, :] * jnp.cross(M[..., 1, :], M[..., 2, :]), axis=-1)

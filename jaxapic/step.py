@@ -5,8 +5,9 @@
 P2G scatters mass and momentum (with the scheme's affine part; for ``mls_mpm`` also the stress
 impulse). The grid update adds the classical MPM stress force (every other scheme), gravity and
 the wall condition. G2P gives new velocities and affine matrices; the velocity gradient updates
-F <- (I + dt grad v) F and J <- (1 + dt tr grad v) J, and particles move x <- x + dt v. A particle
-that would leave the region where its stencil fits inside the grid is clamped back and counted.
+F <- (I + dt grad v) F, J = det F (the weakly compressible fluid tracks J <- (1 + dt tr grad v) J
+instead), and particles move x <- x + dt v. A particle that would leave the region where its
+stencil fits inside the grid is clamped back and counted.
 
 With ``physics.model = "none"``, no walls and dt = 0 a step is exactly one P2G -> G2P round trip.
 
@@ -31,12 +32,13 @@ from jaxtyping import Array, Float, Int
 from . import mac as staggered
 from .diagnostics import grid_kinetic_energy
 from .grid import Grid, GridState
-from .kernels import inside_bounds, stencil
+from .kernels import inertia_diagonal, inside_bounds, stencil
 from .particles import Particles
 from .physics import fluid
 from .physics.boundary import Boundary
 from .physics.forces import grid_force, mls_stress_momentum
 from .physics.materials import MATERIALS, Material, MaterialParams
+from .rotation import determinant
 from .schemes.base import (
     SchemeParams,
     TransferScheme,
@@ -56,13 +58,14 @@ ADVECTION = {"euler": diffrax.Euler, "midpoint": diffrax.Midpoint, "heun": diffr
 class Physics:
     """Static choice of material model: ``model`` none | elastic | fluid_wc | incompressible and,
     for elastic, the ``material`` fixed_corotated | neo_hookean. For incompressible: the particle
-    ``advection`` (a key of ADVECTION) and the pressure solve's relative ``pressure_tolerance`` and
+    ``advection`` (a key of ADVECTION) and the pressure solve's relative ``pressure_tolerance`` (None:
+    by the state's precision, ``fluid.pressure_tolerance``: 1e-8 float64, 1e-5 float32) and
     ``pressure_max_iterations``."""
 
     model: str = "none"
     material: str = "fixed_corotated"
     advection: str = "midpoint"
-    pressure_tolerance: float = 1e-6
+    pressure_tolerance: float | None = None
     pressure_max_iterations: int = 2000
 
     def __post_init__(self):
@@ -119,12 +122,16 @@ class State(eqx.Module):
 def initial_state(particles: Particles, scheme: TransferScheme, grid: Grid,
                   physics: Physics | None = None) -> State:
     """Step 0; its grid kinetic energy is that of the P2G of `particles` (to the MAC faces for
-    the incompressible model)."""
+    the incompressible model). Where the scheme carries B_p = C_p D_p (the linear kernel) and
+    `particles` lack it, it is filled from C with D_p at the current positions."""
     zero = jnp.zeros((), particles.x.dtype)
     count = jnp.zeros((), jnp.int32)
     if physics is not None and physics.model == "incompressible":
-        grid_ke = staggered.p2g(scheme, particles, staggered.MACGrid(grid)).kinetic_energy()
+        mac = staggered.MACGrid(grid)
+        particles = scheme.with_moment(particles, mac.inertia_rows(particles.x, scheme.kernel))
+        grid_ke = staggered.p2g(scheme, particles, mac).kinetic_energy()
         return State(particles, count, zero, count, grid_ke, fluid.PressureStats.zero(particles.x.dtype))
+    particles = scheme.with_moment(particles, inertia_diagonal(particles.x, grid, scheme.kernel)[:, None, :])
     return State(particles, count, zero, count, grid_kinetic_energy(scheme.p2g(particles, grid)))
 
 
@@ -140,6 +147,7 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
     if physics.model == "incompressible":
         return make_incompressible_step(scheme, physics, boundary, grid)
     material = physics.constitutive
+    tracks_J = material is not None and material.tracks == "J"  # fluid_wc; else J = det F
     mls = scheme.force_form == "mls"
     lo, hi = inside_bounds(grid, scheme.kernel)
     margin = 1e-3 * grid.dx  # clamp strictly inside [lo, hi), clear of rounding in floor(X - shift)
@@ -164,16 +172,19 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
             after = GridState(before.mass, boundary.apply(velocity, grid))
         with jax.named_scope("g2p"):
             moved = scheme.g2p(p, before, after, grid, params.scheme, st=st)
-            v, C = moved.v, moved.C
-            grad_v = C if mls else gradient_of_interpolant(st, gather_from_nodes(after.velocity, st))
+            v = moved.v
+            grad_v = moved.C if mls else gradient_of_interpolant(st, gather_from_nodes(after.velocity, st))
             eye = jnp.eye(grid.ndim, dtype=p.x.dtype)
             F = (eye + dt * grad_v) @ p.F
-            J = p.J * (1 + dt * jnp.trace(grad_v, axis1=-2, axis2=-1))
+            if tracks_J:
+                J = p.J * (1 + dt * jnp.trace(grad_v, axis1=-2, axis2=-1))
+            else:
+                J = determinant(F)
         with jax.named_scope("advect"):
             x = p.x + dt * v
             clamped = jnp.clip(x, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
             out = jnp.sum(jnp.any(clamped != x, axis=-1)).astype(jnp.int32)
-        particles = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p, (clamped, v, C, F, J))
+        particles = moved.replace(x=clamped, F=F, J=J)
         return State(particles, state.step + 1, state.time + dt, out, grid_kinetic_energy(after))
 
     return step
@@ -206,6 +217,10 @@ def accelerate_faces(faces_state: staggered.FaceState, open_faces: tuple, gravit
 def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
     """The MAC-grid step of ``physics.model = "incompressible"``: ``step(state, params, dt)``.
 
+    After the projection the face velocity is extrapolated into air (`fluid.extrapolate_into_air`,
+    as far as the kernel and the advection reach) and then reflected into the walls, so G2P and
+    the advection read only projected velocities.
+
     Walls are ``boundary.thickness`` solid cells, free-slip (``boundary.kind = "slip"``) or
     no-slip (``"sticky"``), or just the domain edge (``"none"``, free-slip). Particles pushed into
     a wall by the advection are put back on its surface (the wall's position condition);
@@ -217,6 +232,7 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
     faces = fluid.open_faces(solid)
     fit_lo, fit_hi, lo, hi = particle_bounds(mac, scheme.kernel, thickness)
     kernel = scheme.kernel
+    layers = fluid.extrapolation_layers(kernel.order, grid.ndim)
     solver = ADVECTION[physics.advection]()
 
     def keep_inside(x):
@@ -232,8 +248,10 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
             velocity = accelerate_faces(before, faces, params.gravity, dt)
             labels = fluid.label_cells(p.x, mac, solid)
         with jax.named_scope("pressure"):
-            velocity, stats = fluid.project(velocity, labels, faces, mac, dt, physics.pressure_tolerance,
+            tolerance = fluid.pressure_tolerance(physics.pressure_tolerance, p.x.dtype)
+            velocity, stats = fluid.project(velocity, labels, faces, mac, dt, tolerance,
                                             physics.pressure_max_iterations)
+            velocity = fluid.extrapolate_into_air(velocity, labels, faces, layers)
             velocity = fluid.extend_into_walls(velocity, thickness, no_slip)
         after = staggered.FaceState(before.mass, velocity)
         with jax.named_scope("g2p"):
@@ -246,7 +264,7 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
             x = solver.step(term, zero, dt, p.x, None, solver_state, False)[0]
             outside = (x < jnp.asarray(fit_lo, x.dtype)) | (x >= jnp.asarray(fit_hi, x.dtype))
             out = jnp.sum(jnp.any(outside, axis=-1)).astype(jnp.int32)
-        particles = eqx.tree_at(lambda q: (q.x, q.v, q.C), p, (keep_inside(x), moved.v, moved.C))
-        return State(particles, state.step + 1, state.time + dt, out, after.kinetic_energy(), stats)
+        particles = moved.replace(x=keep_inside(x))  # with G2P's v, C (and B)
+        return State(particles, state.step + 1, state.time + dt, out, after.kinetic_energy(faces), stats)
 
     return step

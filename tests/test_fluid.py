@@ -15,8 +15,15 @@ from jaxapic import mac
 from jaxapic.cli import main
 from jaxapic.config import load_config, to_toml
 from jaxapic.experiment import build
-from jaxapic.gradients import gradient
+from jaxapic.gradients import (
+    central_differences,
+    gradient,
+    initial_values,
+    objective_function,
+    relative_error,
+)
 from jaxapic.physics import fluid
+from jaxapic.step import Physics, initial_state, make_step
 
 MAC = {2: mac.MACGrid(jaxapic.Grid((14, 12), 0.1, (-0.3, 0.2))),
        3: mac.MACGrid(jaxapic.Grid((9, 8, 10), 0.1, (0.1, -0.2, 0.0)))}
@@ -128,6 +135,110 @@ def test_projection_leaves_no_divergence_in_fluid_cells(d, full):
         np.testing.assert_allclose(w, u, atol=1e-8 * scale * grid.dx)
 
 
+def test_extrapolation_fills_air_faces_layer_by_layer():
+    """A field known (= 1) on the open faces touching one fluid cell: each pass fills the unknown
+    open faces with a known neighbour along their face grid, so after L passes exactly the faces
+    within L face-grid steps (Manhattan distance) of a known one are 1, the rest and the closed
+    faces 0 (Bridson 2015, Sec. 4.4)."""
+    grid = mac.MACGrid(jaxapic.Grid((12, 12), 0.1))
+    solid = fluid.solid_cells(grid, 1)
+    faces = fluid.open_faces(solid)
+    labels = np.where(solid, fluid.SOLID, fluid.AIR)
+    labels[5, 4] = fluid.FLUID
+    velocity = tuple(jnp.where(f, 1.0, 0.0) for f in faces)
+    layers = 2
+    filled = jax.jit(lambda u, labels: fluid.extrapolate_into_air(u, labels, faces, layers))(
+        velocity, jnp.asarray(labels, jnp.int8))
+    for a, (u, is_open) in enumerate(zip(filled, faces, strict=True)):
+        index = np.stack(np.meshgrid(*[np.arange(n) for n in is_open.shape], indexing="ij"), -1)
+        known = np.array([[5, 4], [6, 4]] if a == 0 else [[5, 4], [5, 5]])  # the fluid cell's faces
+        distance = np.min(np.abs(index[..., None, :] - known).sum(-1), axis=-1)
+        np.testing.assert_array_equal(np.asarray(u), np.where(is_open & (distance <= layers), 1.0, 0.0))
+    assert fluid.extrapolation_layers(2, 2) == 4 and fluid.extrapolation_layers(3, 3) == 9
+
+
+def test_pressure_tolerance_has_one_default_for_library_and_configs():
+    """`Physics()` leaves the tolerance to the precision and configs resolve it with the same
+    function: 1e-8 in float64, 1e-5 in float32 (literal numbers, as README and config.py say)."""
+    assert Physics("incompressible").pressure_tolerance is None
+    assert fluid.pressure_tolerance(None, jnp.float64) == 1e-8
+    assert fluid.pressure_tolerance(None, "float32") == 1e-5
+    assert fluid.pressure_tolerance(3e-7, jnp.float32) == 3e-7
+    for precision, expected in (("float64", 1e-8), ("float32", 1e-5)):
+        exp = experiment("hydrostatic_tank", f"precision={precision}")
+        assert exp.physics.pressure_tolerance == expected
+        assert fluid.pressure_tolerance(Physics("incompressible").pressure_tolerance, precision) == expected
+    given = experiment("hydrostatic_tank", "physics.pressure_tolerance=1e-9")
+    assert given.physics.pressure_tolerance == 1e-9
+
+
+@pytest.fixture(scope="module")
+def closed_pool():
+    """A 16 x 16-cell MAC grid with 2 wall cells, its open faces and a pool 5 cells deep."""
+    grid = mac.MACGrid(jaxapic.Grid((17, 17), 0.05))
+    solid = fluid.solid_cells(grid, 2)
+    faces = fluid.open_faces(solid)
+    return grid, faces, pool(grid, solid, 2, 5)
+
+
+def test_an_adjoint_pressure_solve_that_does_not_converge_poisons_the_gradient(closed_pool):
+    """Reverse mode through the projection solves L again for the cotangent. A divergence-free
+    input makes the forward solve trivial (b = 0, converged in 0 iterations) while the cotangent of
+    a generic objective needs many iterations: with 3 allowed the gradient must be NaN (as the
+    forward solve's velocities would be), not a silently wrong finite number; with 1000 it is finite."""
+    grid, faces, labels = closed_pool
+    rng = np.random.default_rng(0)
+    weights = tuple(jnp.asarray(rng.normal(size=f.shape)) for f in faces)
+
+    def objective(u, max_iterations):
+        projected, stats = fluid.project(u, labels, faces, grid, 1.0, 1e-10, max_iterations)
+        return sum(jnp.sum(w * p) for w, p in zip(weights, projected, strict=True)), stats
+
+    still = tuple(jnp.zeros(f.shape) for f in faces)
+    gradient_and_stats = jax.jit(jax.grad(objective, has_aux=True))  # max_iterations traced: one compile
+    for max_iterations, finite in ((3, False), (1000, True)):
+        grad, stats = gradient_and_stats(still, max_iterations)
+        assert bool(stats.converged) and int(stats.iterations) == 0
+        assert all(bool(jnp.all(jnp.isfinite(g))) == finite for g in grad), max_iterations
+
+
+def test_face_kinetic_energy_counts_only_open_faces(closed_pool):
+    """After `extend_into_walls` the wall layer holds ghost velocities (here non-zero, with mass on
+    every face): the kinetic energy sums 1/2 m u^2 over the open faces only."""
+    grid, faces, _ = closed_pool
+    rng = np.random.default_rng(1)
+    mass = tuple(rng.uniform(0.5, 1.5, f.shape) for f in faces)
+    velocity = jax.jit(lambda u: fluid.extend_into_walls(u, 2, no_slip=True))(
+        tuple(jnp.asarray(np.where(f, rng.normal(size=f.shape), 0.0)) for f in faces))
+    assert all(np.any(np.asarray(u)[~f] != 0) for u, f in zip(velocity, faces, strict=True))  # ghosts
+    expected = sum(0.5 * np.sum((m * np.asarray(u) ** 2)[f])
+                   for m, u, f in zip(mass, velocity, faces, strict=True))
+    state = mac.FaceState(tuple(jnp.asarray(m) for m in mass), velocity)
+    np.testing.assert_allclose(jax.jit(lambda s: s.kinetic_energy(faces))(state), expected, rtol=1e-13)
+
+
+def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it():
+    """The Taylor-Green field u = U (sin kx cos ky, -cos kx sin ky) in a closed box (12 x 12 cells
+    inside 2 wall cells) runs along the bottom wall with u_x = U sin kx. One pic step (dt = 1e-6):
+    for the particles a quarter cell above the wall the quadratic stencil puts w = (1.5 - 0.75)^2 / 2
+    = 0.28125 on the ghost face row inside the wall, which reflection makes +u (free slip, even) or
+    -u (no slip, odd). So v_x / u_x(x_p) is the transfer's smoothing s (measured 0.87) with free
+    slip and s (1 - 2 w) = 0.38 with no slip; a no-slip flag that is ignored gives 0.87 there."""
+    ratios = {}
+    for kind in ("slip", "sticky"):
+        e = experiment("taylor_green_vortex", "scheme.name=pic", "grid.shape=[17,17]", "grid.dx=0.0625",
+                       f"boundary.kind={kind}", "scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]")
+        step = make_step(e.scheme, e.physics, e.boundary, e.grid)
+        state = jax.jit(lambda s, e=e, step=step: step(s, e.params, 1e-6))(e.initial_state())
+        v0, v = np.asarray(e.particles.v), np.asarray(state.particles.v)
+        near = np.isclose(np.asarray(e.particles.x)[:, 1], 0.125 + 0.25 * 0.0625) & (np.abs(v0[:, 0]) > 0.5)
+        assert near.sum() >= 8
+        ratios[kind] = v[near, 0] / v0[near, 0]
+    assert np.all((ratios["slip"] > 0.8) & (ratios["slip"] < 1.0)), ratios["slip"]
+    ghost_weight = 0.5 * (1.5 - 0.75) ** 2
+    np.testing.assert_allclose(ratios["sticky"], ratios["slip"] * (1 - 2 * ghost_weight), atol=0.05)
+
+
 def test_a_pressure_solve_that_does_not_converge_stops_the_run(tmp_path, capsys):
     code = main(["run", "configs/dam_break.toml", "--set", "physics.pressure_max_iterations=3",
                  "--set", "time.steps=5", "--out", str(tmp_path / "r.h5"), "--quiet"])
@@ -141,17 +252,34 @@ def experiment(config: str, *overrides: str):
     return build(load_config(f"configs/{config}.toml", list(overrides)))
 
 
-@pytest.mark.parametrize("scheme", [pytest.param("pic", marks=pytest.mark.slow), "apic"])
-def test_a_tank_at_rest_stays_at_rest(scheme):
-    """Hydrostatic balance: 200 steps (t = 0.56) of a 12-cell-deep tank under gravity. Measured max
-    particle speed: apic 1.1e-3, pic 0.9e-3, against g t = 5.5 without the pressure (FLIP's noise
-    grows to 3.1e-2). The residue comes from the surface cells, where p = 0 sits half a cell above
-    the liquid."""
-    run = experiment("hydrostatic_tank", f"scheme.name={scheme}").run()
-    speed = np.linalg.norm(run.frames["v"], axis=-1).max()
-    assert run.diagnostics["step"][-1] == 200
-    assert speed < 5e-3
-    assert np.max(run.diagnostics["divergence"]) < 1e-8
+SMALL_TANK_AT_REST = ["grid.shape=[17,17]", "grid.dx=0.0625", "boundary.thickness=1", "scene.hi=[0.9375,0.5]"]
+
+
+def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
+    """Hydrostatic balance, every scheme: a 14 x 7-cell tank (16 x 16 cells, free-slip walls) under
+    gravity, 60 steps (t = 0.34), one jit over the five runs. The particles' max speed stays at
+    round-off relative to g t: measured 0.4e-10 (pic, rpic) to 1.2e-10 (flip). Without the
+    extrapolation into air (surface stencils reading faces between two air cells, which keep their
+    P2G value plus dt g) it was 5e-4 (pic, rpic, apic), 2.9e-3 (pic_flip), 5.9e-3 (flip). The step is
+    built from the library's `Physics` defaults: its pressure tolerance must be float64's 1e-8."""
+    exps = [experiment("hydrostatic_tank", f"scheme.name={name}", *SMALL_TANK_AT_REST)
+            for name in FLUID_SCHEMES]
+    steps = 60
+
+    def run_all():
+        speeds, residuals = [], []
+        for e in exps:
+            physics = Physics("incompressible")
+            step = make_step(e.scheme, physics, e.boundary, e.grid)
+            state = initial_state(e.particles, e.scheme, e.grid, physics)
+            state = jax.lax.fori_loop(0, steps, lambda i, s, e=e, step=step: step(s, e.params, e.dt), state)
+            speeds.append(jnp.max(jnp.linalg.norm(state.particles.v, axis=-1)) / (9.8 * state.time))
+            residuals.append(state.pressure.residual)
+        return jnp.stack(speeds), jnp.stack(residuals)
+
+    relative_speed, residual = jax.jit(run_all)()
+    assert np.all(np.asarray(relative_speed) <= 1e-8), dict(zip(FLUID_SCHEMES, relative_speed, strict=True))
+    assert np.all(np.asarray(residual) <= 1e-8), residual
 
 
 def test_taylor_green_apic_keeps_far_more_energy_than_pic():
@@ -174,11 +302,12 @@ def fluid_comparison():
 
 def test_dam_break_front_follows_martin_and_moyce():
     """configs/dam_break.toml at its resolution (128 x 64 cells, a = 24 cells, 4 particles per
-    cell; pic_flip 0.97, no-slip walls): the surge front stays within 15% of Martin & Moyce (1952)
-    for 1 < T < 3. Measured: +7.0%, +3.8%, +1.6% at T = 1.22, 2.00, 2.55. The other schemes
-    (experiments/fluid_comparison.py), no-slip: flip +8.4/+6.1/+4.0%, rpic -0.6/-7.1/-11.3%,
-    pic -4.8/-12.9/-18.1%, apic +12.9/+16.5/+19.7%; free-slip walls run ahead: pic_flip
-    +15.4/+14.6/+13.0%, apic +17.5/+16.0/+13.9%, pic +5.4/+3.8/+2.8%."""
+    cell; pic_flip 0.97, no-slip walls): the surge front stays within 10% of Martin & Moyce (1952)
+    at T = 1.22, 2.00, 2.55. Measured (experiments/fluid_comparison.py, after the extrapolation into
+    air): +7.1%, +3.9%, +1.6%. What the band rules out (same command, same times): the same run with
+    free-slip walls (sticky acting as slip) +14.9/+14.2/+12.8% (the 15% band of before let it
+    through), FLIP with free slip +16.0/+15.0/+13.6%, and, no-slip, PIC -4.8/-12.8/-18.0%, RPIC
+    -0.8/-7.5/-11.8%, APIC +11.8/+10.7/+9.5%. It does not tell pic_flip from flip (+8.5/+6.1/+4.2%)."""
     exp = experiment("dam_break", "time.steps=310")
     run = exp.run()
     lib = fluid_comparison()
@@ -187,7 +316,7 @@ def test_dam_break_front_follows_martin_and_moyce():
     errors = lib["front_errors"](T, Z, reach)
     window = (lib["MARTIN_MOYCE"][:, 0] > 1) & (lib["MARTIN_MOYCE"][:, 0] < 3)
     assert window.sum() == 3 and np.all(np.isfinite(errors[window]))
-    assert np.all(np.abs(errors[window]) < 0.15), errors
+    assert np.all(np.abs(errors[window]) < 0.10), errors
 
 
 @pytest.mark.slow  # ten compiled sweeps, about a minute; its front measurement runs in the test above
@@ -209,14 +338,20 @@ SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=20"]
 ], ids=["taylor_green", "dam_break"])
 def test_gradients_through_the_pressure_solve_match_finite_differences(config, overrides, wrt):
     """20 incompressible steps, reverse mode through custom_linear_solve (implicit differentiation
-    of the CG solve), against central differences. Measured relative errors: 3e-12 (amplitude),
-    1e-10 (dt), 6e-11 (gravity). The dam break is not differentiated by dt: changing dt moves
-    particles across cell boundaries and the labels change, a jump finite differences see."""
+    of the CG solve), against central differences to 1e-9 relative. Their error is c h^2 down to a
+    relative step h of about 3e-6, round-off below (measured for dt: 4.6e-7 at 1e-4, 3.4e-9 at 1e-5,
+    1.0e-10 at 3e-6, 6.8e-10 at 1e-6; the default eps^(1/3) = 6e-6 gives 7.8e-10), so h = 3e-6.
+    Measured relative errors there: 1.5e-11 (amplitude), 1.0e-10 (dt). The dam break is not
+    differentiated by dt: changing dt moves particles across cell boundaries and the labels change,
+    a jump finite differences see."""
     exp = experiment(config, *SMALL_TANK, *overrides)
-    result = gradient(exp, "final_kinetic_energy", wrt, check=True)
+    result = gradient(exp, "final_kinetic_energy", wrt)
+    f, values = jax.jit(objective_function(exp, wrt, "final_kinetic_energy")), initial_values(exp, wrt)
+    reference = central_differences(f, values, rel_step=3e-6)
     for key in wrt:
         assert np.all(np.abs(np.asarray(result.grad[key])) > 0), key
-        assert result.relative_error[key] < 1e-6, (key, result.relative_error[key])
+        error = relative_error(result.grad[key], reference[key])
+        assert error < 1e-9, (key, error)
 
 
 @pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget

@@ -14,6 +14,8 @@ velocity, `extend_into_walls`) and a free surface where q = 0 in air cells. L is
 (semi)definite; it is solved by conjugate gradients with the
 Jacobi preconditioner inside ``jax.lax.custom_linear_solve``, so derivatives come from a second
 solve with the same operator (implicit differentiation), never from unrolling the iterations.
+The projected velocity is then extrapolated into air as far as the stencils reach
+(`extrapolate_into_air`, Bridson 2015 Sec. 4.4) and reflected into the walls.
 """
 
 from __future__ import annotations
@@ -27,6 +29,14 @@ from jaxtyping import Array, Bool, Float, Int
 from ..mac import MACGrid
 
 AIR, FLUID, SOLID = 0, 1, 2
+# the pressure CG's relative tolerance when none is given, by the dtype of the state
+DEFAULT_TOLERANCE = {"float64": 1e-8, "float32": 1e-5}
+
+
+def pressure_tolerance(tolerance: float | None, dtype) -> float:
+    """`tolerance`, or for None the default of `dtype` (DEFAULT_TOLERANCE: 1e-8 float64, 1e-5
+    float32); the one place both the library step and configs take it from."""
+    return DEFAULT_TOLERANCE[jnp.dtype(dtype).name] if tolerance is None else tolerance
 
 
 class PressureStats(eqx.Module):
@@ -102,6 +112,60 @@ def extend_into_walls(velocity: tuple, thickness: int, no_slip: bool = False) ->
     return tuple(out)
 
 
+def extrapolation_layers(kernel_order: int, ndim: int) -> int:
+    """Layers of air faces `extrapolate_into_air` fills so that every stencil a particle reads is
+    projected: a point in a fluid cell reaches (order + 1) // 2 faces past the known ones along an
+    axis, one more for the advection's Runge-Kutta stages (which leave the cell at CFL <= 1), and
+    layers grow one face-grid neighbour at a time, so a stencil's far corner is ndim times that away."""
+    return ndim * ((kernel_order + 1) // 2 + 1)
+
+
+def face_touches(cells: Bool[Array, "*cells"], axis: int) -> Bool[Array, "*faces"]:
+    """Per face normal to `axis`: whether a cell on either side of it is set (the domain edge has
+    one cell)."""
+    pad = [(0, 0)] * cells.ndim
+    pad[axis] = (1, 1)
+    padded = jnp.pad(cells, pad)
+    n = padded.shape[axis]
+    return jnp.take(padded, np.arange(n - 1), axis=axis) | jnp.take(padded, np.arange(1, n), axis=axis)
+
+
+def shifted(field: Array, axis: int, step: int, fill) -> Array:
+    """field[i - step] along `axis` (the neighbour `step` faces back), `fill` past the edge."""
+    pad = [(0, 0)] * field.ndim
+    pad[axis] = (1, 1)
+    padded = jnp.pad(field, pad, constant_values=fill)
+    n = field.shape[axis]
+    return jnp.take(padded, np.arange(n) + 1 - step, axis=axis)
+
+
+def extrapolate_into_air(velocity: tuple, labels: Int[Array, "*cells"], faces: tuple, layers: int) -> tuple:
+    """The projected face velocity continued into air (Bridson 2015, Sec. 4.4): the open faces that
+    touch a fluid cell are known; each of `layers` passes gives every unknown open face with a known
+    neighbour along its face grid (2 ndim of them) the average of those, then counts it known. The
+    open faces no pass reaches, and the closed ones, are 0. Particles at the surface and the
+    advection then read projected velocities, not the P2G value plus dt g of faces between two air
+    cells. Static `layers` keeps shapes and the compiled program fixed (one loop body)."""
+    fluid = labels == FLUID
+
+    def layer(_, carry):
+        out = []
+        for (u, known), is_open in zip(carry, faces, strict=True):
+            total, count = jnp.zeros_like(u), jnp.zeros(u.shape, jnp.int32)
+            for b in range(u.ndim):
+                for step in (1, -1):
+                    neighbour_known = shifted(known, b, step, False)
+                    total = total + jnp.where(neighbour_known, shifted(u, b, step, 0), 0)
+                    count = count + neighbour_known
+            new = is_open & ~known & (count > 0)
+            out.append((jnp.where(new, total / jnp.maximum(count, 1).astype(u.dtype), u), known | new))
+        return tuple(out)
+
+    known = [face_touches(fluid, a) & is_open for a, is_open in enumerate(faces)]
+    start = tuple((jnp.where(k, u, 0), k) for u, k in zip(velocity, known, strict=True))
+    return tuple(u for u, _ in jax.lax.fori_loop(0, layers, layer, start))
+
+
 def label_cells(x: Float[Array, "n d"], mac: MACGrid, solid: np.ndarray) -> Int[Array, "*cells"]:
     """AIR / FLUID / SOLID per cell: FLUID where a particle sits in a non-solid cell."""
     cell = jnp.floor((x - jnp.asarray(mac.grid.origin, x.dtype)) / mac.dx).astype(jnp.int32)
@@ -172,7 +236,10 @@ def project(velocity: tuple, labels: Int[Array, "*cells"], faces: tuple, mac: MA
 
     A fluid region with no air cell (a full, closed tank) makes L singular with constants in its
     null space; the right-hand side then has its mean over fluid cells removed, which makes the
-    system consistent (it is already so up to round-off: the walls let nothing through)."""
+    system consistent (it is already so up to round-off: the walls let nothing through).
+
+    A solve that misses `tolerance` within `max_iterations` gives NaN velocities; so does the
+    adjoint solve of reverse mode (its cotangent), so a gradient run reports it too."""
     fluid = labels == FLUID
     rhs = jnp.where(fluid, -mac.dx * divergence(velocity, mac.dx), 0)
     n_fluid = jnp.sum(fluid)
@@ -180,7 +247,11 @@ def project(velocity: tuple, labels: Int[Array, "*cells"], faces: tuple, mac: MA
     rhs = jnp.where(fluid & ~jnp.any(labels == AIR), rhs - mean, rhs)
     inverse_diagonal = 1.0 / laplacian_diagonal(fluid, faces).astype(rhs.dtype)
     matvec = lambda q: laplacian(q, fluid, faces)  # noqa: E731
-    solve = lambda mv, b: conjugate_gradients(mv, b, inverse_diagonal, tolerance, max_iterations)  # noqa: E731
+
+    def solve(mv, b):  # also the adjoint solve of reverse mode: a failed one poisons the cotangent
+        x, (iterations, residual) = conjugate_gradients(mv, b, inverse_diagonal, tolerance, max_iterations)
+        return jnp.where(residual <= tolerance, x, jnp.nan), (iterations, residual)
+
     q, (iterations, residual) = jax.lax.custom_linear_solve(matvec, rhs, solve, symmetric=True, has_aux=True)
     projected = tuple(u - g for u, g in zip(velocity, gradient(q, faces), strict=True))
     converged = residual <= tolerance

@@ -10,7 +10,7 @@ or J dpsi/dJ I (fluid). R is the closest proper rotation to F (det R = +1 also f
 det F < 0; Irving et al. 2004), in 2D by a closed form, in 3D as the top eigenvector of Horn's 4x4
 quaternion matrix (Horn 1987) with a custom JVP, not an SVD, so values and derivatives stay finite
 at F = I, at repeated singular values (where SVD derivatives divide by sigma_i - sigma_j) and at
-det F = 0. J = det F by cofactor expansion (`determinant`).
+det F = 0. det F is a cofactor expansion (``rotation.determinant``).
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..rotation import axial, determinant, skew
+
 ROTATION_SQUARINGS = 14  # power 2^14 of the shifted Horn matrix; see closest_rotation_3d
 
 
@@ -31,26 +33,6 @@ def lame_parameters(youngs_modulus, poisson_ratio):
     mu = youngs_modulus / (2 * (1 + poisson_ratio))
     lam = youngs_modulus * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
     return mu, lam
-
-
-def determinant(F: Float[Array, "d d"]) -> Float[Array, ""]:
-    """det F by cofactor expansion: a polynomial, so every derivative is finite (the gradient is the
-    cofactor matrix, also at det F = 0) and no LU factorisation runs per particle."""
-    if F.shape[-1] == 2:
-        return F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
-    return jnp.dot(F[0], jnp.cross(F[1], F[2]))
-
-
-def _cross_matrix(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """[w]_x, the skew matrix with [w]_x v = w x v."""
-    zero = jnp.zeros_like(w[0])
-    return jnp.stack([jnp.stack([zero, -w[2], w[1]]), jnp.stack([w[2], zero, -w[0]]),
-                      jnp.stack([-w[1], w[0], zero])])
-
-
-def _axial(X: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """w with X = [w]_x for skew X."""
-    return jnp.stack([X[2, 1], X[0, 2], X[1, 0]])
 
 
 def _horn_matrix(F: Float[Array, "3 3"]) -> Float[Array, "4 4"]:
@@ -110,8 +92,8 @@ def _closest_rotation_3d_jvp(primals, tangents):
     det_M = jnp.dot(M[0], cofactor_M[0])
     singular = det_M <= jnp.finfo(F.dtype).eps * jnp.trace(M) ** 3
     A = R.T @ dF
-    w = cofactor_M.T @ _axial(A - A.T) / jnp.where(singular, 1, det_M)
-    return R, R @ _cross_matrix(jnp.where(singular, 0, w))
+    w = cofactor_M.T @ axial(A) / jnp.where(singular, 1, det_M)  # axial(A) = axial part of A - A^T
+    return R, R @ skew(jnp.where(singular, 0, w), 3)
 
 
 def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:

@@ -130,13 +130,17 @@ def safe_divide(num, den):
     return jnp.where(positive, num / jnp.where(positive, den, 1), 0)
 
 
-def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid) -> GridState:
-    """Grid mass and velocity from per-particle mass (n,), velocity (n, d) and affine momentum
-    Q_p (n, d, d) (or None): (m v)_i = sum_p w_ip (m_p v_p + Q_p d_ip). Empty nodes get v = 0."""
+def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid, moment_momentum=None) -> GridState:
+    """Grid mass and velocity from per-particle mass (n,), velocity (n, d) and affine momenta (n, d, d)
+    (each or None): (m v)_i = sum_p w_ip (m_p v_p + Q_p d_ip) + M_p grad w_ip, Q_p the
+    `affine_momentum`, M_p the `moment_momentum` (m_p B_p of the linear kernel:
+    w_ip D_p^-1 d_ip = grad w_ip per axis). Empty nodes get v = 0."""
     pair_momentum = mass[:, None, None] * v[:, None, :]  # (n, 1, d)
     if affine_momentum is not None:
         pair_momentum = pair_momentum + jnp.einsum("pab,psb->psa", affine_momentum, st.dpos)
     pair_momentum = st.weight[..., None] * pair_momentum
+    if moment_momentum is not None:
+        pair_momentum = pair_momentum + jnp.einsum("pab,psb->psa", moment_momentum, st.grad)
     node_mass = scatter_to_nodes(st, st.weight * mass[:, None], grid)
     momentum = scatter_vectors_to_nodes(st, pair_momentum, grid)
     return GridState(mass=node_mass, velocity=safe_divide(momentum, node_mass[..., None]))
@@ -171,6 +175,22 @@ class TransferScheme:
         """An initial state in this scheme's representation (C projected, see `project_affine`)."""
         return eqx.tree_at(lambda p: p.C, particles, self.project_affine(particles.C))
 
+    @property
+    def carries_moment(self) -> bool:
+        """Whether particles carry B_p = C_p D_p between steps (``Particles.B``): the affine schemes
+        with the linear kernel, whose D_p depends on the position, so that the next P2G applies
+        the B_p whose angular momentum G2P conserved (Jiang et al. 2015, Sec. 5.3)."""
+        return self.affine != "none" and self.kernel.inverse_inertia is None
+
+    def with_moment(self, particles: Particles, inertia: Float[Array, "n d d"]) -> Particles:
+        """`particles` with ``B`` as this scheme keeps it: where carried, the given B or else
+        C_p D_p from `inertia` (row a: the diagonal of D_p over component a's nodes); else None."""
+        if not self.carries_moment:
+            return particles.replace(B=None)
+        if particles.B is not None:
+            return particles
+        return particles.replace(B=self.project_affine(particles.C) * inertia)
+
     def stencil(self, particles: Particles, grid: Grid) -> Stencil:
         return stencil(particles.x, grid, self.kernel)
 
@@ -182,24 +202,35 @@ class TransferScheme:
         affine momentum m_p C_p (MLS-MPM's stress impulse, see ``physics.forces``)."""
         with jax.named_scope(f"{self.name}_p2g"):
             st = self.stencil(particles, grid) if st is None else st
-            affine = self.affine_momentum(particles, extra_affine_momentum)
-            return p2g_scatter(st, particles.mass, particles.v, affine, grid)
+            affine, moment = self.affine_momenta(particles, extra_affine_momentum)
+            return p2g_scatter(st, particles.mass, particles.v, affine, grid, moment)
 
-    def affine_momentum(self, particles: Particles, extra=None) -> Float[Array, "n d d"] | None:
-        """Q_p = m_p C_p (the part this scheme represents) plus `extra`, or None when both are absent."""
+    def affine_momenta(self, particles: Particles, extra=None):
+        """(Q_p, M_p), each (n, d, d) or None: P2G's affine momentum applied as w_ip Q_p d_ip and as
+        M_p grad w_ip (`p2g_scatter`). Q_p = m_p C_p (the part this scheme represents) plus `extra`;
+        where the particles carry B_p (``carries_moment``), M_p = m_p B_p takes the place of m_p C_p."""
         if self.affine == "none":
-            return extra
+            return extra, None
+        if self.carries_moment and particles.B is not None:
+            return extra, particles.mass[:, None, None] * particles.B
         own = particles.mass[:, None, None] * self.project_affine(particles.C)
-        return own if extra is None else own + extra
+        return (own if extra is None else own + extra), None
 
     def g2p(self, particles: Particles, before: GridState, after: GridState, grid: Grid,
             params: SchemeParams | None = None, *, st: Stencil | None = None) -> Particles:
         """Grid-to-particle transfer: new v and C (positions are advected by the step)."""
         with jax.named_scope(f"{self.name}_g2p"):
             st = self.stencil(particles, grid) if st is None else st
-            sample = GridSample.collocated(st, before, after)
-            v, C = self.g2p_velocity(particles, sample, params or SchemeParams())
-            return eqx.tree_at(lambda p: (p.v, p.C), particles, (v, C))
+            return self.g2p_sample(particles, GridSample.collocated(st, before, after), params)
+
+    def g2p_sample(self, particles: Particles, sample: GridSample, params: SchemeParams | None = None):
+        """`particles` with the v and C of `g2p_velocity` and, where carried, B_p = C_p D_p with the
+        D_p of this fit (``sample.inertia()``). B is updated only where `particles` already carry
+        it (`with_moment`, `step.initial_state`), so G2P keeps the pytree structure of its input
+        (lax.scan carries); without it P2G falls back to m_p C_p at the current positions."""
+        v, C = self.g2p_velocity(particles, sample, params or SchemeParams())
+        carried = self.carries_moment and particles.B is not None
+        return particles.replace(v=v, C=C, B=C * sample.inertia() if carried else None)
 
     def g2p_velocity(self, particles: Particles, sample: GridSample, params: SchemeParams):
         """New particle velocity (n, d) and affine matrix (n, d, d) from the grid `sample`; each

@@ -8,6 +8,10 @@ velocity omega_p, kept as the skew part of ``Particles.C`` (C_p = [omega_p]_x).
 On the MAC grid (one stencil per velocity component) omega_p is the least-squares rigid fit to
 the face velocities, with K_p built from each component's D_p (``rotation.rotational_inertia``).
 
+With the linear kernel, whose D_p depends on the position, the particles also carry
+B_p = [omega_p]_x D_p (its axial part is K_p omega_p = L_p) and the next P2G adds B_p grad w_ip, as
+APIC does (``TransferScheme.carries_moment``).
+
 Conserves angular momentum but still damps the non-rigid affine modes.
 """
 
