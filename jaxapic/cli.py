@@ -35,7 +35,9 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
 
     The output is checkpointed at every frame (complete = False until the end); with `resume` (an
     output file of a run that was cut short) the run continues from its last checkpoint and ends
-    bit for bit as the uninterrupted run would have. A NaN stops the run and removes the file.
+    bit for bit as the uninterrupted run would have. A NaN stops the run and removes the file, and
+    so does a failure to complete the file or its sidecar once the run is done. A run too large for
+    the machine's memory is refused before anything is compiled or written.
     """
     import jax
 
@@ -43,7 +45,7 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
 
     from . import __version__
     from .config import load_config, parse_config, to_toml
-    from .experiment import build
+    from .experiment import build, check_memory
     from .io import RunWriter, read_run, restore_state, state_arrays, write_xdmf
     from .simulate import frame_arrays, run_segments
 
@@ -56,6 +58,7 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
         writer, arrays = RunWriter.reopen(resume)
         try:
             exp = build(parse_config(tomllib.loads(writer.file.attrs["config"])))
+            check_memory([exp], frames_held=False)  # the frames go to the file as the run goes
             state = restore_state(exp.initial_state(), arrays)
         except BaseException:
             writer.close()
@@ -69,6 +72,7 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
         if path.is_dir():
             raise ConfigError(f"--out {str(path)!r} is a directory; give a file name such as run.h5")
         exp = build(config)
+        check_memory([exp], frames_held=False)
         state, start = exp.initial_state(), 0
         writer = RunWriter.create(path, to_toml(exp.resolved_config), __version__)
     t = exp.config.time
@@ -97,8 +101,13 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
         log(f"stopped; continue with: jaxapic run --resume {path}")
         raise
     elapsed = time.perf_counter() - begin
-    writer.finish()
-    write_xdmf(path)
+    try:
+        writer.finish()
+        write_xdmf(path)
+    except BaseException:  # the run is done but its files could not be completed: leave none
+        writer.close()
+        path.unlink(missing_ok=True)
+        raise
     log(summary(read_run(path)["diagnostics"], elapsed))
     log(f"wrote {path} and {path.with_suffix('.xdmf')}")
     return path
@@ -133,7 +142,7 @@ def summary(d: dict, elapsed: float) -> str:
     lines = [f"  {elapsed:.2f} s (compile included); angular momentum {np.round(L0, 12).tolist()} -> "
              f"{np.round(L1, 12).tolist()}, "
              f"total energy change {(energy[-1] - E0) / max(abs(E0), 1e-300):+.3e} (relative), "
-             f"max |v| dt / dx {np.max(d['cfl']):.3g}"]
+             f"max CFL number (wave speed + max |v|) dt / dx {np.max(d['cfl']):.3g}"]
     clamped = np.asarray(d["out_of_domain"])
     if clamped.any():
         lines.append(f"  warning: particles left the grid and were clamped back {int(clamped.sum())} times "
@@ -206,11 +215,11 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(execute_grad(args)))
         elif args.command in ("plot", "render", "info"):
             from . import plotting
+            from .io import open_output
 
             runs = args.runs if args.command == "plot" else [args.run]
-            missing = [r for r in runs if not Path(r).is_file()]
-            if missing:
-                raise ConfigError(f"{missing[0]}: no such output file")
+            for run in runs:  # missing, not HDF5, or not written by jaxapic: a ConfigError
+                open_output(run).close()
             if args.command == "plot":
                 print(f"wrote {plotting.plot_runs(runs, args.out)}")
             elif args.command == "render":

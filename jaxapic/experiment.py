@@ -16,14 +16,16 @@ import numpy as np
 from .config import Config
 from .grid import Grid
 from .mac import MACGrid
+from .memory import check_fits, run_bytes
 from .options import ConfigError
 from .particles import Particles
+from .physics import fluid
 from .physics.boundary import Boundary
 from .physics.materials import MaterialParams
 from .physics.stability import free_fall_speed, resolve_dt
 from .scenes import build_scene, check_initial_state
 from .schemes import SchemeParams, TransferScheme, make_scheme
-from .simulate import Run, simulate
+from .simulate import Run, frame_steps, simulate
 from .step import Params, Physics, State, initial_state, particle_bounds, wall_thickness
 
 
@@ -50,8 +52,21 @@ class Experiment:
 
     def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps
+        check_memory([self])
         return simulate(self.scheme, self.physics, self.boundary, self.grid, self.particles, self.params,
                         self.dt, steps, self.config.time.save_every, progress=progress)
+
+
+def check_memory(exps: list[Experiment], frames_held: bool = True) -> None:
+    """Refuse (ConfigError), before compiling, a run or a sweep's batch of runs of one signature that
+    would not fit in memory (`jaxapic.memory`); `frames_held`: every frame stays in memory (sweeps,
+    `Experiment.run`), else one (``jaxapic run`` writes them as it goes)."""
+    exp, t = exps[0], exps[0].config.time
+    frames = len(frame_steps(t.steps, t.save_every)) if frames_held else 1
+    parts = run_bytes(exp.grid.shape, exp.physics.model == "incompressible", exp.particles.num,
+                      exp.scheme.kernel.support, np.dtype(exp.config.precision).itemsize, t.steps, frames)
+    check_fits(parts, len(exps), f"grid.shape = {list(exp.grid.shape)}, {exp.particles.num} particles, "
+                                 f"time.steps = {t.steps}, time.save_every = {t.save_every}")
 
 
 def params_gravity(config: Config) -> tuple:
@@ -97,7 +112,7 @@ def build(config: Config) -> Experiment:
     grid = config.make_grid()
     scheme = make_scheme(config.scheme.name, config.scheme.kernel)
     ph = config.physics
-    tolerance = ph.pressure_tolerance or (1e-8 if config.precision == "float64" else 1e-5)
+    tolerance = fluid.pressure_tolerance(ph.pressure_tolerance, config.precision)
     physics = Physics(ph.model, ph.material, ph.advection, tolerance, ph.pressure_max_iterations)
     boundary = Boundary(config.boundary.kind, config.boundary.thickness)
     particles = build_scene(config.scene.kind, config.scene.params, grid, config.precision, config.seed)

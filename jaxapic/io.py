@@ -90,21 +90,24 @@ def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Partic
     if not path.is_file():
         raise ConfigError(f"initial-state file {str(path)!r} does not exist")
     arrays = {}
+    needs = ("an initial-state file needs " + ", ".join(f"/particles/{n}" for n in REQUIRED_DATASETS)
+             + " (optional: /particles/C, /particles/F)")
+    if not h5py.is_hdf5(path):
+        raise ConfigError(f"initial-state file {str(path)!r} is not an HDF5 file; {needs}")
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise ConfigError(f"initial-state file {str(path)!r} is not a readable HDF5 file ({err})") from None
+        raise ConfigError(f"initial-state file {str(path)!r} is not a readable HDF5 file "
+                          f"({str(err).splitlines()[0]})") from None
     with f:
+        if "particles" not in f:
+            raise ConfigError(f"{path}: not an initial-state file (no /particles group); {needs}")
         for name in REQUIRED_DATASETS + OPTIONAL_DATASETS:
             key = f"/particles/{name}"
             if key in f:
                 arrays[name] = np.asarray(f[key][()], dtype=np.float64)
             elif name in REQUIRED_DATASETS:
-                raise ConfigError(
-                    f"{path}: dataset {key} is missing; an initial-state file needs "
-                    + ", ".join(f"/particles/{n}" for n in REQUIRED_DATASETS)
-                    + " (optional: /particles/C, /particles/F)"
-                )
+                raise ConfigError(f"{path}: dataset {key} is missing; {needs}")
     n = arrays["x"].shape[0] if arrays["x"].ndim == 2 else -1
     expected = {"x": (n, ndim), "v": (n, ndim), "mass": (n,), "volume": (n,),
                 "C": (n, ndim, ndim), "F": (n, ndim, ndim)}
@@ -222,6 +225,35 @@ def read_group(group: h5py.Group) -> dict[str, np.ndarray]:
     return out
 
 
+OUTPUT_ATTRIBUTES = ("config", "jaxapic_version", "complete")
+
+
+def open_output(path: str | os.PathLike, mode: str = "r", label: str | None = None) -> h5py.File:
+    """Open an output file of ``jaxapic run`` or ``sweep``, refusing with a one-line ConfigError
+    (prefixed by `label`, default the path) a missing file, a file that is not HDF5, and an HDF5
+    file that jaxapic did not write (no `OUTPUT_ATTRIBUTES` root attributes, or a checkpointed or
+    complete run without /diagnostics and /frames)."""
+    path = Path(path)
+    label = label or str(path)
+    expected = "expected an output file of jaxapic run or jaxapic sweep"
+    if not path.is_file():
+        raise ConfigError(f"{label}: no such output file")
+    if not h5py.is_hdf5(path):
+        raise ConfigError(f"{label}: not an HDF5 file; {expected}")
+    try:
+        f = h5py.File(path, mode)
+    except OSError as err:
+        raise ConfigError(f"{label}: not a readable HDF5 file ({str(err).splitlines()[0]})") from None
+    attributes = [name for name in OUTPUT_ATTRIBUTES if name not in f.attrs]
+    written = not attributes and (f.attrs["complete"] or "checkpoint" in f.attrs)  # rows exist
+    groups = [f"/{group}" for group in ("diagnostics", "frames") if written and group not in f]
+    if attributes or groups:
+        f.close()
+        missing = ("root attribute " + ", ".join(attributes)) if attributes else ", ".join(groups)
+        raise ConfigError(f"{label}: not a jaxapic output file (no {missing}); {expected}")
+    return f
+
+
 class IncompleteRunError(ConfigError):
     """An output file whose run was cut short (no ``complete`` attribute)."""
 
@@ -254,12 +286,7 @@ class RunWriter:
         """Open a cut-short output file to continue it: drops rows written after its last checkpoint
         and returns (writer, the checkpointed state's arrays)."""
         path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"--resume {str(path)!r}: no such output file")
-        try:
-            f = h5py.File(path, "r+")
-        except OSError as err:
-            raise ConfigError(f"--resume {str(path)!r}: not a readable HDF5 file ({err})") from None
+        f = open_output(path, "r+", f"--resume {str(path)!r}")
         if f.attrs.get("complete", False):
             f.close()
             raise ConfigError(f"--resume {str(path)!r}: the run is already complete")
@@ -354,7 +381,7 @@ def read_run(path: str | os.PathLike, allow_incomplete: bool = False) -> dict:
 
     Raises IncompleteRunError for a run that was cut short unless `allow_incomplete`.
     """
-    with h5py.File(path, "r") as f:
+    with open_output(path) as f:
         attrs = dict(f.attrs)
         if not attrs.get("complete", False) and not allow_incomplete:
             step = attrs.get("checkpoint_step")

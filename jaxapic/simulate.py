@@ -27,6 +27,7 @@ from .mac import MACGrid
 from .particles import Particles
 from .physics.boundary import Boundary
 from .physics.materials import MaterialParams
+from .physics.stability import cfl_number
 from .schemes import SchemeParams, TransferScheme
 from .step import Params, Physics, State, initial_state, make_step
 
@@ -104,7 +105,9 @@ def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme
         diag["elastic_energy"] = jnp.sum(p.volume.astype(wide) * psi.astype(wide))
     diag["out_of_domain"] = state.out_of_domain.astype(wide)  # float: diffrax fills save buffers with inf
     speed = jnp.sqrt(jnp.max(jnp.sum(p.v.astype(wide) ** 2, axis=-1)))
-    diag["cfl"] = speed * jnp.asarray(dt, wide) / grid.dx
+    material_wide = jax.tree.map(lambda a: jnp.asarray(a, wide), params.material)
+    diag["cfl"] = cfl_number(physics.model, material_wide, p.mass.astype(wide), p.volume.astype(wide), speed,
+                             jnp.asarray(dt, wide), grid.dx)  # what the dt guard checks
     if state.pressure is not None:
         diag["pressure_iterations"] = state.pressure.iterations.astype(wide)
         diag["pressure_residual"] = state.pressure.residual.astype(wide)
@@ -301,7 +304,8 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     (steps + 1, ...): time, step, mass, linear_momentum, angular_momentum, kinetic_energy,
     affine_kinetic_energy, grid_kinetic_energy (of the updated grid each state came from; step 0:
     the P2G of the initial state), potential_energy (-sum m g.x), elastic_energy (with a
-    material), out_of_domain (particles clamped in that step) and cfl (max |v| dt / dx). Frames
+    material), out_of_domain (particles clamped in that step) and cfl ((c + max |v|) dt / dx,
+    c the material's wave speed: `physics.stability.cfl_number`, what the dt guard checks). Frames
     (x, v, C) at `frame_steps(steps, save_every)`. With `check_finite` a NaN or inf in any
     diagnostic (they cover x, v, C, F and J) raises NonFiniteError naming the first step and
     quantity, at the end of the frame interval where it arose.

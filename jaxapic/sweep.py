@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import __version__
 from .config import load_config, parse_override, to_toml
 from .diagnostics import momentum_scales, total_energy
-from .experiment import Experiment, build
+from .experiment import Experiment, build, check_memory
 from .io import save_figure, write_csv, write_run
 from .options import ConfigError
 from .simulate import BatchCollector, first_failure, run_segments
@@ -142,6 +142,11 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
     a warning is logged. Run files of an earlier sweep into the same folder are removed first.
     """
     runs = plan(config_path, overrides, overs)
+    groups: dict = {}
+    for index, (_, exp) in enumerate(runs):
+        groups.setdefault(_signature(exp), []).append(index)
+    for indices in groups.values():  # every batch fits in memory, or nothing runs
+        check_memory([runs[i][1] for i in indices])
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is a file; give a folder for the sweep's runs")
@@ -150,9 +155,6 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
         log(f"replacing the {len(stale)} run files of an earlier sweep in {out}")
         for path in stale:
             path.unlink()
-    groups: dict = {}
-    for index, (_, exp) in enumerate(runs):
-        groups.setdefault(_signature(exp), []).append(index)
     log(f"jaxapic sweep: {len(runs)} runs in {len(groups)} compiled batch(es) on "
         f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
     rows, curves = [None] * len(runs), [None] * len(runs)

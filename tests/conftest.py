@@ -17,11 +17,16 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 import jaxapic  # noqa: E402
 from jaxapic.kernels import inside_bounds  # noqa: E402
 
+# The default profile is derandomized (the same examples every run: CI never fails on a new draw)
+# and keeps no example database; the long one draws fresh examples, for local exploration:
+# JAXAPIC_HYPOTHESIS_PROFILE=jaxapic-long make test
 settings.register_profile(
-    "jaxapic", deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow]
+    "jaxapic", deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True, database=None, print_blob=True,
 )
 settings.register_profile(
-    "jaxapic-long", deadline=None, max_examples=500, suppress_health_check=[HealthCheck.too_slow]
+    "jaxapic-long", deadline=None, max_examples=500, suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,
 )
 settings.load_profile(os.environ.get("JAXAPIC_HYPOTHESIS_PROFILE", "jaxapic"))
 

@@ -12,6 +12,9 @@ from jaxapic.cli import main
 
 
 def _bad_init(path, kind):
+    if kind == "text":
+        path.write_text("x, y\n0.5, 0.5\n")
+        return
     a = random_init(path)
     with h5py.File(path, "a") as f:
         if kind == "nan":
@@ -27,6 +30,8 @@ def _bad_init(path, kind):
             rng = np.random.default_rng(0)
             f["/particles/x"] = rng.uniform(0.3, 0.6, (40, 3))
             f["/particles/v"] = np.zeros((40, 3))
+        elif kind == "no_particles":
+            f.move("/particles", "/points")
         elif kind == "negative_mass":
             m = a["mass"].copy()
             m[3] = -1.0
@@ -69,6 +74,11 @@ BROKEN = [  # (--set items or a config file's text, initial-state defect, expect
     ([], "missing", "/particles/mass is missing"),
     ([], "3d", "expected (40, 2)"),
     ([], "negative_mass", "/particles/mass[3] = -1.0; must be > 0"),
+    ([], "text", "init.h5' is not an HDF5 file; an initial-state file needs /particles/x"),
+    ([], "no_particles", "not an initial-state file (no /particles group)"),
+    # 1e12 nodes: more memory than any machine has; refused before compiling, naming the keys
+    (["grid.shape=[1000000,1000000]"], None, "grid.shape = [1000000, 1000000], 208 particles, "
+     "time.steps = 7, time.save_every = 3: the run needs about 8e+04 GB of memory"),
 ]
 
 
@@ -99,3 +109,55 @@ def test_broken_config_is_a_clear_error_and_writes_nothing(tmp_path, capsys, ite
     assert not out.exists() and not out.with_suffix(".xdmf").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         {"broken.toml", "init.h5"} & {p.name for p in tmp_path.iterdir()})
+
+
+def _foreign_file(path, kind):
+    """A file jaxapic did not write: plain text, HDF5 with a dataset of someone else's, or HDF5 with
+    jaxapic's root attributes and nothing else."""
+    if kind == "text":
+        path.write_text("step,energy\n0,1.0\n")
+        return
+    with h5py.File(path, "w") as f:
+        if kind == "attributes":
+            f.attrs.update({"config": "", "jaxapic_version": "0", "complete": True})
+        else:
+            f["/diagnostics/energy"] = np.ones(3)
+
+
+NOT_OUTPUT_FILES = [  # (command, the file's kind, expected message): each reader of output files
+    ("info", "text", "run.h5: not an HDF5 file; expected an output file of jaxapic run or jaxapic sweep"),
+    ("info", "hdf5", "run.h5: not a jaxapic output file (no root attribute config, jaxapic_version, "
+                     "complete)"),
+    ("plot", "hdf5", "run.h5: not a jaxapic output file (no root attribute"),
+    ("info", "attributes", "run.h5: not a jaxapic output file (no /diagnostics, /frames)"),
+    ("render", "text", "run.h5: not an HDF5 file"),
+    ("resume", "hdf5", "--resume '{path}': not a jaxapic output file"),
+    ("resume", "text", "--resume '{path}': not an HDF5 file"),
+]
+
+
+@pytest.mark.parametrize("command, kind, message", NOT_OUTPUT_FILES, ids=[f"{c}-{k}" for c, k, _ in
+                                                                          NOT_OUTPUT_FILES])
+def test_a_file_jaxapic_did_not_write_is_a_clear_error(tmp_path, capsys, command, kind, message):
+    """Not "the run was cut short" or a traceback: one line saying what the file is not."""
+    run = tmp_path / "run.h5"
+    _foreign_file(run, kind)
+    before = run.read_bytes()
+    out = ["--out", str(tmp_path / ("fig.png" if command == "plot" else "anim.gif"))]
+    argv = {"info": ["info", str(run)], "plot": ["plot", str(run), *out],
+            "render": ["render", str(run), *out], "resume": ["run", "--resume", str(run), "--quiet"]}[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message.format(path=run) in err, err
+    assert err.startswith("jaxapic: error: ") and err.count("\n") == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["run.h5"] and run.read_bytes() == before
+
+
+def test_a_sweep_too_large_for_memory_is_refused_with_its_batch(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    code = main(["sweep", "configs/rotating_disk.toml", *SMALL, *sets("grid.shape=[1000000,1000000]"),
+                 "--over", "scheme.flip_ratio=0.1,0.2", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "time.save_every = 3 x a batch of 2 runs: the run needs about 1.6e+05 GB" in err, err
+    assert not out.exists()

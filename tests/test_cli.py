@@ -133,26 +133,40 @@ def test_xdmf_points_at_existing_datasets(tmp_path):
 
 @pytest.mark.parametrize("scheme", ["pic", "apic", "rpic"])
 def test_cli_matches_library(tmp_path, scheme):
-    """The CLI's diagnostics equal those computed directly with the library on the same particles."""
+    """The CLI's diagnostics and frames equal seven steps written out with the library's transfers
+    (P2G, G2P, x += dt v) on the same particles, at a dt that moves them by several percent of a
+    cell per step."""
+    dt = 0.005  # |v| ~ 1, dx = 1/16: CFL ~ 0.1
     init = tmp_path / "init.h5"
     a = random_init(init)
-    code, out = run_cli(tmp_path, *SMALL, *sets(f"scheme.name={scheme}"), "--init", str(init))
+    code, out = run_cli(tmp_path, *SMALL, *sets(f"scheme.name={scheme}", f"time.dt={dt}"),
+                        "--init", str(init))
     assert code == 0
     grid = Grid((16, 16), 0.0625)
     s = make_scheme(scheme, "quadratic")
+
+    def step(p):
+        g = s.p2g(p, grid)
+        q = s.g2p(p, g, g, grid)
+        return q.replace(x=p.x + dt * q.v)
+
     p = s.prepare(make_particles(**{k: jnp.asarray(v) for k, v in a.items()}))
-    step = jax.jit(lambda p: s.g2p(p, g := s.p2g(p, grid), g, grid))
+    step = jax.jit(step)
     expected = [particle_diagnostics(p, grid, s.kernel)]
     for _ in range(7):
         p = step(p)
         expected.append(particle_diagnostics(p, grid, s.kernel))
     with h5py.File(out) as f:
+        assert np.all(f["diagnostics/out_of_domain"][()] == 0)  # no clamping: the library steps hold
         for name in ("mass", "linear_momentum", "angular_momentum", "kinetic_energy",
                      "affine_kinetic_energy"):
             want = np.stack([np.asarray(e[name]) for e in expected])
             np.testing.assert_allclose(f["diagnostics"][name][()], want, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(f["frames/x"][-1], np.asarray(p.x), rtol=0, atol=0)
+        x = f["frames/x"][()]
+        np.testing.assert_allclose(x[-1], np.asarray(p.x), rtol=0, atol=1e-14)
         np.testing.assert_allclose(f["frames/v"][-1], np.asarray(p.v), rtol=1e-12, atol=1e-14)
+    moved = np.linalg.norm(x[-1] - a["x"], axis=-1)
+    assert np.median(moved) > 0.3 * grid.dx  # the particles moved: dt > 0 is exercised
 
 
 def test_init_without_C_starts_at_zero(tmp_path):
@@ -190,8 +204,7 @@ def test_crash_while_writing_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.setattr(io, "_xdmf", explode)
     with pytest.raises(RuntimeError, match="disk full"):
         run_cli(tmp_path, *SMALL)
-    assert not (tmp_path / "out.xdmf").exists()
-    assert not list(tmp_path.glob(".*partial*"))
+    assert list(tmp_path.iterdir()) == []  # no out.h5, out.xdmf or .out.partial-* temporaries
 
 
 def test_initial_state_file_round_trip(tmp_path):

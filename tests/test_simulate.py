@@ -14,8 +14,9 @@ from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_di
 from jaxapic import simulate as simulate_module
 from jaxapic.physics.boundary import Boundary
 from jaxapic.physics.materials import MaterialParams
+from jaxapic.physics.stability import resolve_dt
 from jaxapic.simulate import NonFiniteError, frame_steps, segment_lengths, simulate, simulate_round_trips
-from jaxapic.step import Params, Physics
+from jaxapic.step import Params, Physics, initial_state
 
 GRID = Grid((16, 16), 1 / 16)
 
@@ -66,24 +67,24 @@ def test_grid_kinetic_energy_is_the_transfer_grid():
     assert d["grid_kinetic_energy"][0] > d["kinetic_energy"][1]
 
 
-def test_new_flip_ratio_does_not_recompile():
+def test_new_flip_ratio_does_not_recompile(monkeypatch):
+    """Three flip ratios, one trace each of the transfer (a fresh function object) and of the run's
+    loop (its jit cache cleared first): a count of 0 from a cache hit fails too."""
     scheme = make_scheme("pic_flip", "linear")
     p = disk(scheme)
-    trip = eqx.debug.assert_max_traces(max_traces=1)(
+    counted = eqx.debug.assert_max_traces(max_traces=1)(
         lambda p, params: scheme.g2p(p, g := scheme.p2g(p, GRID, params), g, GRID, params))
-    trip = jax.jit(trip)
+    trip = jax.jit(counted)
     for ratio in (0.0, 0.5, 0.97):
         trip(p, SchemeParams(flip_ratio=jnp.asarray(ratio)))
+    assert eqx.debug.get_num_traces(counted) == 1
     traces = []
     real_make_step = simulate_module.make_step
-    counting = lambda *a: (traces.append(1), real_make_step(*a))[1]  # noqa: E731
-    try:
-        simulate_module.make_step = counting
-        runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a)))
-                for a in (0.1, 0.9, 0.3)]
-    finally:
-        simulate_module.make_step = real_make_step
-    assert len(traces) <= 1  # one compile serves every ratio (none if an earlier test compiled it)
+    monkeypatch.setattr(simulate_module, "make_step", lambda *a: (traces.append(1), real_make_step(*a))[1])
+    simulate_module._advance.clear_cache()
+    runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a)))
+            for a in (0.1, 0.9, 0.3)]
+    assert len(traces) == 1  # traced once here, and one compile serves every ratio
     assert not np.allclose(runs[0].particles.v, runs[1].particles.v)
 
 
@@ -101,3 +102,26 @@ def test_nan_stops_the_run_at_the_end_of_its_frame_interval(monkeypatch):
     failed_at = int(re.search(r"step (\d+)", str(err.value)).group(1))
     assert 0 < failed_at <= sum(lengths) < 5000
     assert failed_at > sum(lengths[:-1])  # inside the last segment run
+
+
+@pytest.mark.parametrize("model, wave_speed", [
+    # E = 1e4, nu = 0.3: mu = E / 2.6, lambda = 0.3 E / (1.3 x 0.4); c = sqrt((lambda + 2 mu) / rho), rho = 2
+    ("elastic", np.sqrt((1e4 * 0.3 / (1.3 * 0.4) + 2 * 1e4 / 2.6) / 2.0)),
+    ("fluid_wc", np.sqrt(400.0 / 2.0)),  # K = 400: c = sqrt(K / rho)
+])
+def test_cfl_diagnostic_includes_the_wave_speed(model, wave_speed):
+    """The ``cfl`` diagnostic is (c + max |v|) dt / dx with the material's wave speed c, by hand, and
+    the same number the dt guard uses: dt = "auto" with time.cfl = 0.4 records exactly 0.4."""
+    scheme = make_scheme("apic", "quadratic")
+    p = disk(scheme)
+    p = eqx.tree_at(lambda q: q.mass, p, 2.0 * p.volume)
+    params = Params(gravity=jnp.zeros(2), material=MaterialParams(jnp.asarray(1e4), jnp.asarray(0.3)))
+    physics = Physics(model)
+    state = initial_state(p, scheme, GRID, physics)
+    max_speed = np.max(np.linalg.norm(np.asarray(p.v), axis=-1))
+    dt = 1e-4
+    cfl = simulate_module.observe(state, params, dt, GRID, scheme, physics)["cfl"]
+    np.testing.assert_allclose(cfl, (wave_speed + max_speed) * dt / GRID.dx, rtol=1e-13)
+    auto = resolve_dt("auto", 0.4, False, model, params.material, p, GRID.dx)
+    np.testing.assert_allclose(simulate_module.observe(state, params, auto, GRID, scheme, physics)["cfl"],
+                               0.4, rtol=1e-14)

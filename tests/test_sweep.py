@@ -79,14 +79,16 @@ def test_sweep_shards_over_several_devices(tmp_path):
 
 
 def test_traced_sweep_compiles_once_and_equals_runs_one_by_one(tmp_path, monkeypatch):
-    """Three Young's moduli are one batch: the step is traced once (a save_every no other test
-    uses keeps the jit cache cold), and each run equals the same run done alone, to round-off."""
+    """Three Young's moduli are one batch: the step is traced once (the jit cache cleared first, so a
+    compile by an earlier test cannot pass as 0 traces), and each run equals the same run done
+    alone, to round-off."""
     import jaxapic.simulate as simulate_module
     from jaxapic.sweep import run_sweep
 
     traces = []
     real = simulate_module.make_step
     monkeypatch.setattr(simulate_module, "make_step", lambda *a: (traces.append(a), real(*a))[1])
+    simulate_module._advance.clear_cache()
     settings = [*SMALL[:-2], "time.steps=45", "time.save_every=15"]
     values = ["500", "800", "1000"]
     rows = run_sweep("configs/colliding_disks.toml", settings, ["physics.youngs_modulus=" + ",".join(values)],
