@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import equinox as eqx
@@ -11,9 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxapic import SCHEMES, Grid, make_particles
+from jaxapic import SCHEMES, Grid, make_particles, make_scheme, sample_ball
 from jaxapic.cli import main
 from jaxapic.config import load_config
+from jaxapic.diagnostics import momentum_scales, total_energy
 from jaxapic.experiment import build
 from jaxapic.physics.boundary import Boundary
 from jaxapic.physics.materials import (
@@ -24,7 +26,9 @@ from jaxapic.physics.materials import (
     lame_parameters,
     polar_rotation,
 )
-from jaxapic.step import initial_state, make_step
+from jaxapic.schemes import SchemeParams
+from jaxapic.simulate import observe, solve
+from jaxapic.step import Params, Physics, initial_state, make_step
 
 MATERIALS = {"fixed_corotated": FixedCorotated(), "neo_hookean": NeoHookean(),
              "fluid_wc": WeaklyCompressibleFluid()}
@@ -98,20 +102,175 @@ def test_walls_follow_the_mpm88_convention():
 # --- whole runs ----------------------------------------------------------------------------------
 
 
-def test_vibrating_bar_period_matches_fixed_free_bar():
-    """The tip's period is 4 L / sqrt(E / rho) within 3% (measured: 0.02016 vs 0.02, 0.8%)."""
-    exp = experiment("vibrating_bar", "time.steps=700")
-    run = exp.run()
-    x, t = run.frames["x"], run.frames["time"]
-    tip = x[0, :, 0] > x[0, :, 0].max() - 0.5 * exp.grid.dx
-    u = x[:, tip, 0].mean(axis=1)
+BAR_POISSON_RATIO = 0.3
+BAR = ["grid.shape=[24,12]", "grid.dx=0.03125", f"physics.poisson_ratio={BAR_POISSON_RATIO}",
+       "time.steps=500"]
+
+
+@functools.cache
+def bar_tip(scheme: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t, u): the vibrating bar's mean tip position along x after every step (one compiled solve)."""
+    exp = experiment("vibrating_bar", *BAR, f"scheme.name={scheme}")
+    x0 = np.asarray(exp.particles.x)
+    tip = np.nonzero(x0[:, 0] > x0[:, 0].max() - 0.5 * exp.grid.dx)[0]
+    steps = exp.config.time.steps
+    run = jax.jit(lambda state: solve(state, exp.params, exp.dt, exp.scheme, exp.physics, exp.boundary,
+                                      exp.grid, steps, save=lambda s: jnp.mean(s.particles.x[tip, 0]))[1])
+    return np.arange(1, steps + 1) * exp.dt, np.asarray(run(exp.initial_state()))
+
+
+def zero_crossings(t: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Times where u - mean(u) changes sign, linearly interpolated."""
     u = u - u.mean()
-    i = np.where(np.diff(np.sign(u)) != 0)[0]
-    crossings = t[i] - u[i] * (t[i + 1] - t[i]) / (u[i + 1] - u[i])
-    assert len(crossings) >= 4
+    i = np.nonzero(np.diff(np.sign(u)) != 0)[0]
+    return t[i] - u[i] * (t[i + 1] - t[i]) / (u[i + 1] - u[i])
+
+
+def test_vibrating_bar_period_matches_the_plane_strain_strip():
+    """The first axial mode of a fixed-free bar has period T = 4 L / c. The bar is a thin strip of
+    a plane-strain body: free to contract across its width, not along z, so sigma_yy = 0 and
+    eps_zz = 0 give sigma_xx = E / (1 - nu^2) eps_xx and c = sqrt(E / ((1 - nu^2) rho)).
+    With nu = 0.3 that is 4.8% faster than sqrt(E / rho), what the plane-stress Lame
+    lambda = E nu / ((1 + nu)(1 - nu)) gives the strip (4 mu (lambda + mu) / (lambda + 2 mu) = E),
+    and 10% slower than the laterally confined P wave sqrt((lambda + 2 mu) / rho): the 1.5% band
+    rules both out. (With the config's nu = 0 all three agree, so the test sets nu = 0.3.)
+    Measured (apic, dx = L / 16, 2.7 periods): +0.6%."""
+    t, u = bar_tip("apic")
+    crossings = zero_crossings(t, u)
+    assert len(crossings) >= 5
     period = 2 * np.mean(np.diff(crossings))
-    expected = 4 * 0.5 / np.sqrt(1e4 / 1.0)
-    assert abs(period - expected) / expected < 0.03, (period, expected)
+    c = np.sqrt(1e4 / ((1 - BAR_POISSON_RATIO**2) * 1.0))
+    expected = 4 * 0.5 / c
+    assert abs(period - expected) / expected < 0.015, (period, expected)
+
+
+def test_vibrating_bar_keeps_its_amplitude_with_apic_not_pic():
+    """Half the tip's peak-to-peak motion over the second full period, relative to the first:
+    APIC keeps >= 90% (measured 0.991) while PIC's transfers damp the mode (measured 0.77), and so
+    does APIC with its affine term dropped (0.77: it is PIC)."""
+    kept = {}
+    for scheme in ("apic", "pic"):
+        t, u = bar_tip(scheme)
+        crossings = zero_crossings(t, u)
+        periods = [(t >= a) & (t < b) for a, b in zip(crossings[:-2:2], crossings[2::2], strict=True)]
+        amplitude = [np.ptp(u[window]) / 2 for window in periods]
+        assert len(amplitude) >= 2
+        kept[scheme] = amplitude[-1] / amplitude[0]
+    assert kept["apic"] >= 0.9 and kept["pic"] < 0.9, kept
+
+
+# An elastic disk (ball) in free space, no walls: it spins, shears and compresses
+# (v = u + A (x - c), C = A), fixed-corotated with nu = 0.3, c dt / dx = 0.37, 100 steps; every
+# scheme, kernel and dimension appears (the affine schemes with both smooth kernels), each run
+# with and without gravity in one vmapped compile. The linear-kernel affine L is
+# tests/test_angular_momentum.py's. FLIP and PIC/FLIP with the linear kernel are left out: with
+# elastic forces they blow up here within 60-80 steps (the linear kernel's cell-crossing noise,
+# undamped).
+FREE_CASES = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadratic", 2),
+              ("apic", "quadratic", 2), ("apic", "cubic", 2), ("rpic", "quadratic", 2), ("rpic", "cubic", 2),
+              ("mls_mpm", "quadratic", 2), ("mls_mpm", "cubic", 2),
+              ("pic", "linear", 3), ("apic", "quadratic", 3), ("mls_mpm", "cubic", 3)]
+AFFINE = ("apic", "rpic", "mls_mpm")
+FREE_STEPS = 100
+FREE_GRAVITY = {2: (0.3, -1.0), 3: (0.3, -1.0, 0.5)}  # oblique: an axis mix-up shows
+VELOCITY_GRADIENT = {2: [[-0.3, -1.6], [2.4, 0.1]],  # spin 2, shear 0.4, compression -0.2
+                     3: [[-0.3, -1.6, 0.4], [2.4, 0.1, -0.6], [-0.2, 1.2, -0.2]]}
+
+
+def free_body(d: int):
+    """(grid, particles, dt): a disk of radius 4 cells on 16^2 (a ball of 1.6 cells on 8^3) at the
+    centre, mass = volume (rho = 1), moving with 0.1 along every axis plus VELOCITY_GRADIENT."""
+    grid = Grid((16,) * 2, 1 / 16) if d == 2 else Grid((8,) * 3, 1 / 8)
+    centre = np.full(d, 0.5)
+    x, vol = sample_ball(centre, 0.25 if d == 2 else 0.2, grid.dx, ppc=2)
+    A = np.asarray(VELOCITY_GRADIENT[d])
+    v = 0.1 + (np.asarray(x) - centre) @ A.T
+    particles = make_particles(x, v, mass=vol, volume=vol, C=np.broadcast_to(A, (len(x), d, d)))
+    mu, lam = lame_parameters(1000.0, 0.3)
+    return grid, particles, 0.37 * grid.dx / np.sqrt(lam + 2 * mu)
+
+
+@functools.cache
+def free_run(scheme_name: str, kernel: str, d: int) -> dict[str, np.ndarray]:
+    """The diagnostics of `observe` for the initial state and after every step, each
+    (2, FREE_STEPS + 1, ...): row 0 without gravity, row 1 with FREE_GRAVITY; also "t", "g", "M"
+    and "scale" = sum_p m_p |v_p| + M |g| t_end."""
+    grid, particles, dt = free_body(d)
+    scheme, physics = make_scheme(scheme_name, kernel), Physics("elastic")
+    particles = scheme.prepare(particles)
+    gravity = np.stack([np.zeros(d), FREE_GRAVITY[d]])
+    material = MaterialParams(*(jnp.full(2, value) for value in (1000.0, 0.3, 400.0)))
+    params = Params(jnp.asarray(gravity), material, SchemeParams(jnp.full(2, 0.97)))
+    state = initial_state(particles, scheme, grid, physics)
+
+    def run(params):
+        first = observe(state, params, dt, grid, scheme, physics)
+        rest = solve(state, params, dt, scheme, physics, Boundary("none"), grid, FREE_STEPS)[1]
+        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+
+    diagnostics = jax.tree.map(np.asarray, jax.jit(jax.vmap(run))(params))
+    M, t = float(np.sum(particles.mass)), np.arange(FREE_STEPS + 1) * dt
+    scale = momentum_scales(particles)["P"] + M * np.linalg.norm(gravity[1]) * t[-1]
+    return {**diagnostics, "t": t, "g": gravity, "M": M, "scale": scale}
+
+
+@pytest.mark.parametrize("case", FREE_CASES, ids=lambda c: f"{c[0]}-{c[1]}-{c[2]}d")
+def test_free_body_momentum_is_p0_plus_m_g_t(case):
+    """Internal forces sum to zero on the grid (sum_i grad w_ip = 0; MLS: sum_i w_ip (x_i - x_p)
+    = 0) and the transfers keep momentum, so P(t) = P0 + M g t to round-off (1e-13 of the
+    momentum scale; measured <= 6.4e-15), without and with gravity. Rules out gravity applied
+    twice (error 0.15 of the scale) and FLIP's increment with the wrong sign (P0 - M g t, and
+    the body blows up: particles are clamped)."""
+    r = free_run(*case)
+    assert np.all(r["out_of_domain"] == 0)  # no clamping: nothing outside the physics acts
+    assert np.all(r["mass"] == r["mass"][:, :1])
+    P = r["linear_momentum"]
+    expected = P[:, :1] + r["M"] * r["g"][:, None, :] * r["t"][None, :, None]
+    assert np.max(np.abs(P - expected)) < 1e-13 * r["scale"], np.max(np.abs(P - expected)) / r["scale"]
+
+
+def relative_angular_momentum_drift(r: dict) -> float:
+    """max_t |L(t) - L(0)| / |L(0)| of the run without gravity."""
+    L = r["angular_momentum"][0].reshape(FREE_STEPS + 1, -1)
+    return float(np.max(np.linalg.norm(L - L[0], axis=-1)) / np.linalg.norm(L[0]))
+
+
+def test_spinning_disk_keeps_angular_momentum_with_affine_schemes():
+    """Affine schemes with the quadratic and cubic kernels keep the spinning, deforming elastic
+    body's L to <= 1e-12 relative over 100 steps (measured <= 2.4e-14; the classical force and
+    MLS-MPM's stress impulse are torque-free for a symmetric Kirchhoff stress), while PIC loses
+    > 1% (measured 0.99 and 1.0 with the linear kernel in 2D and 3D); APIC with its affine term
+    dropped loses 0.99."""
+    drift = {case: relative_angular_momentum_drift(free_run(*case)) for case in FREE_CASES}
+    for (scheme, kernel, d), value in drift.items():
+        if scheme in AFFINE:
+            assert value <= 1e-12, (scheme, kernel, d, value)
+    assert drift[("pic", "linear", 2)] > 1e-2 and drift[("pic", "linear", 3)] > 1e-2, drift
+
+
+@pytest.mark.parametrize("case", FREE_CASES, ids=lambda c: f"{c[0]}-{c[1]}-{c[2]}d")
+def test_free_body_energy_budget(case):
+    """E = kinetic + affine kinetic + elastic + potential, with gravity, no walls, relative to the
+    initial kinetic energy K0 (the potential's datum is arbitrary). The explicit step's O(dt)
+    error stays bounded and the transfers only dissipate (P2G and G2P are weighted averages, so by
+    Jensen's inequality neither adds kinetic energy): E <= E0 + 2% K0 throughout (measured
+    <= 0.3% in 2D, 0.9% in 3D; a grid force of the wrong sign or FLIP's increment with the wrong
+    sign make it grow). PIC, which drops every non-constant mode at G2P, loses >= 50% (measured
+    87% 2D, 76% 3D, linear kernel) and never gains in a step beyond round-off; the affine schemes
+    and FLIP keep >= 92% (measured losses 1.8-5.1%), which APIC with its affine term dropped
+    (loss 88% in 2D) does not; PIC/FLIP 0.97 lies between (measured loss 32%: 5% to 50%)."""
+    r = free_run(*case)
+    E = total_energy({k: v[1] for k, v in r.items() if k.endswith("_energy")})
+    K0 = r["kinetic_energy"][1, 0] + r["affine_kinetic_energy"][1, 0]
+    excess = (E - E[0]) / K0
+    assert excess.max() <= 0.02, excess.max()
+    if case[0] == "pic":
+        assert np.diff(E).max() <= 1e-12 * K0, np.diff(E).max() / K0
+        assert excess[-1] <= -0.5, excess[-1]
+    elif case[0] == "pic_flip":
+        assert -0.5 < excess[-1] < -0.05, excess[-1]
+    else:
+        assert excess.min() >= -0.08, excess.min()
 
 
 SMALL_DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
@@ -130,20 +289,6 @@ def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
     np.testing.assert_array_equal(d["mass"], d["mass"][0])
     assert np.max(np.abs(d["linear_momentum"] - d["linear_momentum"][0])) < 1e-13 * scale
     assert d["elastic_energy"].max() > 1e-3 * d["kinetic_energy"][0]  # they did collide
-
-
-def test_spinning_disk_keeps_angular_momentum_with_affine_schemes():
-    """Over 1000 steps of a spinning elastic disk (32^2 grid) apic, rpic and mls_mpm keep L to
-    ~1e-15 relative while pic loses all of it (measured: pic 1.0, apic 1.4e-15, rpic 8e-16,
-    mls_mpm 2.7e-16); the test asks for a 1e6 margin."""
-    base = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.radius=0.25", "time.steps=1000"]
-    drift = {}
-    for s in ("pic", "apic", "rpic", "mls_mpm"):
-        L = experiment("spinning_disk", *base, f"scheme.name={s}").run().diagnostics["angular_momentum"]
-        drift[s] = abs(L[-1] - L[0]) / abs(L[0])
-    assert drift["pic"] > 0.5
-    for s in ("apic", "rpic", "mls_mpm"):
-        assert drift[s] < 1e-6 * drift["pic"], drift
 
 
 @pytest.mark.parametrize("scheme", ["pic", "flip", "apic", "mls_mpm"])
@@ -242,7 +387,7 @@ def test_auto_dt_follows_the_cfl_number():
 # configs other tests already run (with their own overrides), and the slowest to compile, are
 # smoke-tested only by `make test-all`
 COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_green_vortex",
-           "sloshing_tank", "dam_break_3d", "drop"}
+           "sloshing_tank", "dam_break_3d", "drop", "vibrating_bar"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p
