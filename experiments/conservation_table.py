@@ -15,6 +15,8 @@ Writes conservation.md, conservation.csv and conservation.png
 (2D, quadratic kernel, rotating disk: L and E against the number of trips).
 
     python experiments/conservation_table.py --out results/conservation [--quick]
+
+``--schemes``, ``--kernels`` and ``--trips`` narrow or shorten the table (the test suite's smoke run).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from jaxapic.config import load_config  # noqa: E402
 from jaxapic.diagnostics import momentum_scales  # noqa: E402
 from jaxapic.experiment import build  # noqa: E402
 from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.options import ConfigError, name_list  # noqa: E402
 
 TRIPS = 100
 # The scenes, as --set overrides of the default config, per dimension.
@@ -72,10 +75,10 @@ def changes(d: dict, scales: dict, n: int) -> dict[str, float]:
     }
 
 
-def run_one(scheme_name: str, kernel: str, overrides: list[str]):
-    """TRIPS round trips of one scheme and kernel: (diagnostics, momentum scales, particle count)."""
+def run_one(scheme_name: str, kernel: str, overrides: list[str], trips: int = TRIPS):
+    """`trips` round trips of one scheme and kernel: (diagnostics, momentum scales, particle count)."""
     exp = build(load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}",
-                                               f"time.steps={TRIPS}", f"time.save_every={TRIPS}"]))
+                                               f"time.steps={trips}", f"time.save_every={trips}"]))
     return exp.run().diagnostics, momentum_scales(exp.particles), exp.particles.num
 
 
@@ -83,14 +86,14 @@ def fmt(value: float, signed: bool = False) -> str:
     return "0" if value == 0 else (f"{value:+.1e}" if signed else f"{value:.1e}")
 
 
-def summary_table(rows: list[dict], dims) -> list[str]:
+def summary_table(rows: list[dict], dims, schemes, kernels, trips: int = TRIPS) -> list[str]:
     """One line per scheme x kernel: angular momentum and energy change after all trips."""
     cols = [(d, scene, c) for d in dims for scene in SCENES[d]
             for c in (("angular momentum", "energy") if scene.startswith("rotating") else ("energy",))]
     head = [f"{d}D {scene}: {'ΔL' if c == 'angular momentum' else 'ΔE'}" for d, scene, c in cols]
-    final = {(r["dim"], r["scene"], r["scheme"], r["kernel"]): r for r in rows if r["trips"] == TRIPS}
+    final = {(r["dim"], r["scene"], r["scheme"], r["kernel"]): r for r in rows if r["trips"] == trips}
     body = [[name, kernel, *(fmt(final[d, scene, name, kernel][c], c == "energy") for d, scene, c in cols)]
-            for name in SCHEMES if name != "mls_mpm" for kernel in KERNELS]
+            for name in schemes for kernel in kernels]
     return markdown_table(["scheme", "kernel", *head], body, left=2)
 
 
@@ -98,30 +101,40 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/conservation", help="output folder")
     parser.add_argument("--quick", action="store_true", help="2D only (the make demo run)")
+    transfer_schemes = [n for n in SCHEMES if n != "mls_mpm"]  # at dt = 0 mls_mpm is APIC
+    parser.add_argument("--schemes", default=",".join(transfer_schemes), help="comma-separated schemes")
+    parser.add_argument("--kernels", default=",".join(KERNELS), help="comma-separated kernels")
+    parser.add_argument("--trips", type=int, default=TRIPS, help="round trips per run (>= 1)")
     args = parser.parse_args(argv)
-    out = Path(args.out)
+    try:
+        schemes = name_list("--schemes", args.schemes, transfer_schemes)
+        kernels = name_list("--kernels", args.kernels, KERNELS)
+    except ConfigError as e:
+        parser.error(str(e))
+    if args.trips < 1:
+        parser.error(f"--trips {args.trips}: expected an integer >= 1")
+    out, trips = Path(args.out), args.trips
     dims = (2,) if args.quick else (2, 3)
 
     rows, curves = [], {}
     start = time.perf_counter()
     for d in dims:
         for scene, overrides in SCENES[d].items():
-            for name in SCHEMES:
-                for kernel in KERNELS:
-                    if name == "mls_mpm":  # at dt = 0 it is APIC: nothing new to measure
-                        continue
-                    diag, scales, n = run_one(name, kernel, overrides)
-                    for trips in (1, TRIPS):
+            for name in schemes:
+                for kernel in kernels:
+                    diag, scales, n = run_one(name, kernel, overrides, trips)
+                    for k in sorted({1, trips}):
                         rows.append({"dim": d, "scene": scene, "scheme": name, "kernel": kernel,
-                                     "particles": n, "trips": trips, **changes(diag, scales, trips)})
+                                     "particles": n, "trips": k, **changes(diag, scales, k)})
                     if d == 2 and kernel == "quadratic" and scene == "rotating disk":
                         curves[name] = diag
     elapsed = time.perf_counter() - start
 
     write_csv(out / "conservation.csv", rows)
 
-    lines = [f"Relative change after {TRIPS} round trips (ΔL angular momentum, ΔE energy):", "",
-             *summary_table(rows, dims), "", "All quantities, after 1 and after 100 round trips:", "",
+    lines = [f"Relative change after {trips} round trips (ΔL angular momentum, ΔE energy):", "",
+             *summary_table(rows, dims, schemes, kernels, trips), "",
+             f"All quantities, after 1 and after {trips} round trips:", "",
              *markdown_table(["dim", "scene", "scheme", "kernel", "trips", *COLUMNS],
                              [[f"{r['dim']}D", r["scene"], r["scheme"], r["kernel"], r["trips"],
                                *(fmt(r[c], c == "energy") for c in COLUMNS)] for r in rows], left=4)]
@@ -143,9 +156,11 @@ def main(argv=None):
     fig.tight_layout()
     save_figure(fig, out / "conservation.png", dpi=120)
 
-    print(f"{len(rows) // 2} runs of {TRIPS} round trips in {elapsed:.0f} s")
+    runs = {(r["dim"], r["scene"], r["scheme"], r["kernel"]) for r in rows}
+    print(f"{len(runs)} runs of {trips} round trips in {elapsed:.0f} s")
     for name in ("conservation.md", "conservation.csv", "conservation.png"):
         print(f"wrote {out / name}")
+    return rows
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ cannot represent,
 relative to the initial speed v0. PIC (a = 0) is smooth and dissipative; FLIP (a = 1) keeps energy
 and accumulates this sub-grid noise. Writes flip_ratio.png, flip_ratio.csv and the sweep's files.
 
-    python experiments/flip_ratio_sweep.py --out results/flip_ratio [--ratios 17]
+    python experiments/flip_ratio_sweep.py --out results/flip_ratio [--ratios 17] [--steps N]
 """
 
 from __future__ import annotations
@@ -57,12 +57,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/flip_ratio")
     parser.add_argument("--ratios", type=int, default=17, help="number of ratios in [0, 1] (>= 16)")
+    parser.add_argument("--steps", type=int, help="steps of each run (default: the config's)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     ratios = np.linspace(0.0, 1.0, args.ratios)
     over = "scheme.flip_ratio=" + ",".join(f"{a:.6g}" for a in ratios)
-    rows = run_sweep(CONFIG, SETTINGS, [over], out)
-    grid = load_config(CONFIG, SETTINGS).make_grid()
+    settings = SETTINGS + ([f"time.steps={args.steps}"] if args.steps else [])
+    rows = run_sweep(CONFIG, settings, [over], out)
+    grid = load_config(CONFIG, settings).make_grid()
     table = []
     for row in rows:
         table.append({"flip_ratio": float(row["scheme.flip_ratio"]),
@@ -86,6 +88,7 @@ def main(argv=None):
         print(f"a = {r['flip_ratio']:.4f}  E_T/E_0 = {r['final/initial energy']:.4f}  "
               f"noise = {r['velocity noise']:.3e}")
     print(f"wrote {out / 'flip_ratio.png'} and {out / 'flip_ratio.csv'}")
+    return table
 
 
 if __name__ == "__main__":

@@ -9,6 +9,9 @@ drift |L_T - L_0| / sum_p m_p |x_p - x_cm| |v_p| (at t = 0), clamped particles, 
 time.
 
     python experiments/scheme_comparison.py --out results/scheme_comparison [--quick]
+
+``--steps``, ``--schemes`` and ``--scenes`` shorten or narrow the comparison (the test suite's smoke
+run uses them).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from jaxapic import SCHEMES  # noqa: E402
 from jaxapic.diagnostics import total_energy  # noqa: E402
 from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.options import ConfigError, name_list  # noqa: E402
 from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCENES = {
@@ -45,14 +49,23 @@ def main(argv=None):
     parser.add_argument("--out", default="results/scheme_comparison", help="output folder")
     parser.add_argument("--quick", action="store_true", help="fewer steps (the make demo run)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--steps", type=int, help="steps of every scene (overrides --quick)")
+    parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated scheme names")
+    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
     args = parser.parse_args(argv)
     out = Path(args.out)
+    try:
+        scenes = {name: SCENES[name] for name in name_list("--scenes", args.scenes, SCENES)}
+        schemes = name_list("--schemes", args.schemes, SCHEMES)
+    except ConfigError as e:
+        parser.error(str(e))
 
     rows = []
-    for scene, path in SCENES.items():
-        overrides = [f"time.steps={QUICK[scene]}"] if args.quick else []
+    for scene, path in scenes.items():
+        steps = args.steps or (QUICK[scene] if args.quick else None)
+        overrides = [f"time.steps={steps}"] if steps else []
         folder = out / scene
-        summary = run_sweep(path, overrides, ["scheme.name=" + ",".join(SCHEMES)], folder,
+        summary = run_sweep(path, overrides, ["scheme.name=" + ",".join(schemes)], folder,
                             log=lambda *_: None, progress=not args.quiet)
         fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
         for row in summary:
@@ -91,6 +104,7 @@ def main(argv=None):
     print(f"wrote {len(rows)} runs ({out}/<scene>/run_*.h5, with summary.csv and summary.png), "
           f"figures {out}/<scene>.png, "
           f"table {out / 'scheme_comparison.md'} and {out / 'scheme_comparison.csv'}")
+    return rows
 
 
 if __name__ == "__main__":

@@ -140,3 +140,13 @@ def check_table(prefix: str, table: dict, options: dict[str, Option], ndim: int 
         else:  # defaults are valid values; normalise them too (e.g. a scalar spin in 3D)
             out[name] = None if opt.default is None else check_option(key, opt.default, opt, ndim)
     return out
+
+
+def name_list(key: str, text: str, allowed) -> list[str]:
+    """The comma-separated names of `text` (e.g. an experiment's ``--schemes pic,apic``), each one of
+    `allowed`; raises ConfigError naming `key` and the allowed names."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in allowed]
+    if unknown or not names:
+        raise _bad(key, text, f"comma-separated names from {', '.join(allowed)}")
+    return names

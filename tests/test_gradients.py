@@ -246,21 +246,6 @@ def test_inverse_youngs_modulus_converges_at_full_resolution(tmp_path):
 
 
 @pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
-def test_transfer_jacobian_keeps_the_modes_each_scheme_represents(tmp_path):
-    """Eigenvalues 1 of one round trip: PIC keeps the d translations, RPIC adds the rotation, APIC
-    all d + d^2 affine modes, FLIP every particle velocity (n d)."""
-    table = _experiment("transfer_jacobian")["main"](["--out", str(tmp_path), "--cells", "10"])
-    rows = {r["scheme"]: r for r in table}
-    n_d = rows["flip"]["kept, velocity block"]
-    assert rows["pic"]["kept (|λ| > 0.999)"] == 2
-    assert rows["rpic"]["kept (|λ| > 0.999)"] == 3
-    assert rows["apic"]["kept (|λ| > 0.999)"] == 6
-    assert rows["flip"]["kept (|λ| > 0.999)"] == n_d == rows["flip"]["dimension"] // 3
-    trace = {name: r["trace / dimension"] for name, r in rows.items()}
-    assert trace["pic"] < trace["rpic"] < trace["apic"]
-
-
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_optimized_initial_velocity_is_the_ballistic_answer(tmp_path):
     result = _experiment("optimize_initial_velocity")["main"](["--out", str(tmp_path), "--steps", "120"])
     assert result["distance"] < 1e-10

@@ -1,0 +1,66 @@
+"""Smoke runs of the experiment scripts at toy sizes, so none can rot: `make demo`'s scheme
+comparison, the Δt = 0 conservation table, the PIC/FLIP ratio sweep and the transfer-Jacobian
+spectra. Each asserts what its table says, not only that files appear."""
+
+import runpy
+
+import numpy as np
+import pytest
+
+
+def experiment(name):
+    return runpy.run_path(f"experiments/{name}.py", run_name="experiment")["main"]
+
+
+def test_scheme_comparison_the_make_demo_script(tmp_path):
+    rows = experiment("scheme_comparison")(
+        ["--out", str(tmp_path), "--steps", "4", "--schemes", "pic,apic", "--scenes", "spinning_disk",
+         "--quiet"])
+    assert [(r["scene"], r["scheme"]) for r in rows] == [("spinning_disk", "pic"), ("spinning_disk", "apic")]
+    assert all(r["steps"] == 4 and np.isfinite(r["final/initial energy"]) for r in rows)
+    spinning = {r["scheme"]: r["angular momentum drift"] for r in rows if r["scene"] == "spinning_disk"}
+    assert spinning["apic"] < 1e-12 < spinning["pic"]  # APIC keeps L exactly, PIC loses some each step
+    for name in ("spinning_disk.png", "scheme_comparison.md", "scheme_comparison.csv",
+                 "spinning_disk/summary.csv", "spinning_disk/run_0001.h5"):
+        assert (tmp_path / name).exists(), name
+
+
+def test_conservation_table_narrowed(tmp_path):
+    rows = experiment("conservation_table")(
+        ["--out", str(tmp_path), "--quick", "--schemes", "pic,apic", "--kernels", "quadratic",
+         "--trips", "5"])
+    final = {(r["scene"], r["scheme"]): r for r in rows if r["trips"] == 5}
+    assert set(final) == {(s, n) for s in ("rotating disk", "Taylor-Green") for n in ("pic", "apic")}
+    assert all(r["mass"] < 1e-14 and r["linear momentum"] < 1e-13 for r in final.values())
+    assert final["rotating disk", "apic"]["angular momentum"] < 1e-12
+    assert final["rotating disk", "pic"]["angular momentum"] > 1e-4  # PIC's G2P drops the rotation
+    assert final["Taylor-Green", "pic"]["energy"] < final["Taylor-Green", "apic"]["energy"] <= 1e-14
+    text = (tmp_path / "conservation.md").read_text()
+    assert "after 5 round trips" in text and (tmp_path / "conservation.png").exists()
+
+
+def test_conservation_table_refuses_unknown_names(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        experiment("conservation_table")(["--out", str(tmp_path), "--schemes", "pic,mls"])
+    assert '--schemes = "pic,mls": expected comma-separated names from pic, flip' in capsys.readouterr().err
+
+
+def test_flip_ratio_sweep_short(tmp_path):
+    table = experiment("flip_ratio_sweep")(["--out", str(tmp_path), "--ratios", "16", "--steps", "3"])
+    np.testing.assert_allclose(sorted(r["flip_ratio"] for r in table), np.linspace(0, 1, 16), atol=1e-6)
+    assert all(np.isfinite(r["velocity noise"]) and r["final/initial energy"] > 0 for r in table)
+    assert (tmp_path / "flip_ratio.png").exists() and (tmp_path / "flip_ratio.csv").exists()
+
+
+def test_transfer_jacobian_keeps_the_modes_each_scheme_represents(tmp_path):
+    """Eigenvalues 1 of one round trip: PIC keeps the d translations, RPIC adds the rotation, APIC
+    all d + d^2 affine modes, FLIP every particle velocity (n d)."""
+    table = experiment("transfer_jacobian")(["--out", str(tmp_path), "--cells", "8"])
+    rows = {r["scheme"]: r for r in table}
+    n_d = rows["flip"]["kept, velocity block"]
+    assert rows["pic"]["kept (|λ| > 0.999)"] == 2
+    assert rows["rpic"]["kept (|λ| > 0.999)"] == 3
+    assert rows["apic"]["kept (|λ| > 0.999)"] == 6
+    assert rows["flip"]["kept (|λ| > 0.999)"] == n_d == rows["flip"]["dimension"] // 3
+    trace = {name: r["trace / dimension"] for name, r in rows.items()}
+    assert trace["pic"] < trace["rpic"] < trace["apic"]
