@@ -48,7 +48,7 @@ class Experiment:
         return dataclasses.replace(self.config, time=dataclasses.replace(self.config.time, dt=self.dt))
 
     def initial_state(self) -> State:
-        return initial_state(self.particles, self.scheme, self.grid, self.physics)
+        return initial_state(self.particles, self.scheme, self.grid, self.physics, self.boundary)
 
     def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps

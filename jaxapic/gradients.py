@@ -107,7 +107,7 @@ def run_objective(exp: Experiment, objective, component=None, target=None,
             diag = observe(state, params, dt, exp.grid, exp.scheme, exp.physics)
             return objective_value(objective, state, diag, component, target)
 
-        state = initial_state(particles, exp.scheme, exp.grid, exp.physics)
+        state = initial_state(particles, exp.scheme, exp.grid, exp.physics, exp.boundary)
         if steps == 0:
             return value(state)
         return solve(state, params, dt, exp.scheme, exp.physics, exp.boundary, exp.grid, steps,

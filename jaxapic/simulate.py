@@ -149,13 +149,17 @@ class StepSolver(diffrax.AbstractSolver):
 _NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a term; StepSolver ignores it
 
 
-def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int,
+def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length,
           adjoint: diffrax.AbstractAdjoint | None = None,
           progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None,
-          final: Callable | None = None):
+          final: Callable | None = None, max_steps: int | None = None):
     """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
     (length, ...), the `observe` diagnostics after every step, recorded with ``SaveAt(steps=True,
     fn=...)``).
+
+    `length` is a Python int, or, with a static bound `max_steps` >= it, a traced one: one compiled
+    loop then serves every length up to `max_steps`, and the observations have `max_steps` rows,
+    the rows past `length` filled with inf (diffrax's padding).
 
     This is the library's time loop; runs and sweeps call it once per frame interval, gradients
     (``jaxapic.gradients``) once for a whole run. `adjoint` defaults to diffrax's
@@ -178,7 +182,8 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
                                   diffrax.SubSaveAt(t1=True, fn=last)])
     solution = diffrax.diffeqsolve(
         _NO_VECTOR_FIELD, StepSolver(step), jnp.zeros((), dtype), jnp.asarray(length, dtype),
-        jnp.ones((), dtype), state, (params, dt), saveat=saveat, max_steps=max(length, 1),
+        jnp.ones((), dtype), state, (params, dt), saveat=saveat,
+        max_steps=max(length, 1) if max_steps is None else max_steps,
         adjoint=adjoint or diffrax.RecursiveCheckpointAdjoint(),
         progress_meter=progress_meter or diffrax.NoProgressMeter(),
     )
@@ -187,18 +192,23 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     return (native(last) if final is None else last), observations
 
 
-def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length: int):
-    """`length` steps from `state`: (state, observations, each (length, ...)); `solve` with the
-    default adjoint."""
-    return solve(state, params, dt, scheme, physics, boundary, grid, length)
+def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length,
+                 max_steps: int | None = None):
+    """`length` steps from `state`: (state, observations, each (length, ...), or (max_steps, ...)
+    padded with inf for a traced `length` <= `max_steps`); `solve` with the default adjoint."""
+    return solve(state, params, dt, scheme, physics, boundary, grid, length, max_steps=max_steps)
 
 
 STATIC = ("scheme", "physics", "boundary", "grid")
 
 
-@partial(jax.jit, static_argnames=STATIC + ("length", "batched"))
-def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched):
-    core = partial(advance_core, scheme=scheme, physics=physics, boundary=boundary, grid=grid, length=length)
+@partial(jax.jit, static_argnames=STATIC + ("batched", "max_length"))
+def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched, max_length):
+    """`length` (traced, <= the static `max_length`) steps: one compile per run serves its frame
+    intervals of every length (the last one is often shorter)."""
+    length = jnp.asarray(length, jnp.int32)
+    core = partial(advance_core, scheme=scheme, physics=physics, boundary=boundary, grid=grid, length=length,
+                   max_steps=max_length)
     return jax.vmap(core)(state, params, dt) if batched else core(state, params, dt)
 
 
@@ -248,9 +258,12 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
                desc=f"{scheme.name}", dynamic_ncols=True)
     with bar:
         step = start
+        max_length = max(1, min(save_every, steps))  # the same for a run and its resumed rest
         for length in segment_lengths(start, steps, save_every):
-            state, obs = _advance(state, params, dt, scheme, physics, boundary, grid, length, batched)
-            obs = jax.tree.map(np.asarray, obs)
+            state, obs = _advance(state, params, dt, scheme, physics, boundary, grid, length, batched,
+                                  max_length)
+            rows = (slice(None), slice(length)) if batched else slice(length)  # drop the inf padding
+            obs = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], obs)
             if check_finite:
                 _check_finite(obs, step + 1, float(dt))
             on_segment(state, obs, step + 1)
@@ -312,7 +325,7 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     """
     save_every = save_every or max(steps, 1)
     collect = RunCollector()
-    start = initial_state(particles, scheme, grid, physics)
+    start = initial_state(particles, scheme, grid, physics, boundary)
     last = run_segments(scheme, physics, boundary, grid, start, params, dt, steps, save_every,
                         check_finite=check_finite, progress=progress, on_segment=collect)
     return collect.run(last, float(dt), steps, save_every)

@@ -120,16 +120,19 @@ class State(eqx.Module):
 
 
 def initial_state(particles: Particles, scheme: TransferScheme, grid: Grid,
-                  physics: Physics | None = None) -> State:
+                  physics: Physics | None = None, boundary: Boundary | None = None) -> State:
     """Step 0; its grid kinetic energy is that of the P2G of `particles` (to the MAC faces for
-    the incompressible model). Where the scheme carries B_p = C_p D_p (the linear kernel) and
+    the incompressible model, over the faces outside `boundary`'s wall layer, as every later
+    step counts them). Where the scheme carries B_p = C_p D_p (the linear kernel) and
     `particles` lack it, it is filled from C with D_p at the current positions."""
     zero = jnp.zeros((), particles.x.dtype)
     count = jnp.zeros((), jnp.int32)
     if physics is not None and physics.model == "incompressible":
         mac = staggered.MACGrid(grid)
         particles = scheme.with_moment(particles, mac.inertia_rows(particles.x, scheme.kernel))
-        grid_ke = staggered.p2g(scheme, particles, mac).kinetic_energy()
+        thickness = 0 if boundary is None else wall_thickness(boundary)
+        grid_ke = staggered.p2g(scheme, particles, mac).kinetic_energy(
+            fluid.open_faces(fluid.solid_cells(mac, thickness)))
         return State(particles, count, zero, count, grid_ke, fluid.PressureStats.zero(particles.x.dtype))
     particles = scheme.with_moment(particles, inertia_diagonal(particles.x, grid, scheme.kernel)[:, None, :])
     return State(particles, count, zero, count, grid_kinetic_energy(scheme.p2g(particles, grid)))

@@ -2,13 +2,27 @@
 
 Every drawn example has the same shapes (a fixed grid per dimension, a fixed particle count), so a
 jitted function compiles once per scheme x kernel x dimension, not once per example.
+
+Compile time is most of the suite's time, so the pytest-xdist workers of a run share one
+persistent compilation cache: a program compiled by one worker (or rebuilt by another test) is
+loaded, not compiled again. (Lower XLA optimisation levels were measured too: they compile 10-15%
+faster and run the longer tests up to 2x slower, a loss overall.)
 """
 
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
-import jax
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# one cache per test run (every xdist worker of a run shares PYTEST_XDIST_TESTRUNUID)
+COMPILATION_CACHE = Path(tempfile.gettempdir()) / (
+    f"jaxapic-tests-{os.environ.get('PYTEST_XDIST_TESTRUNUID', os.getpid())}")
+jax.config.update("jax_compilation_cache_dir", str(COMPILATION_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -29,6 +43,11 @@ settings.register_profile(
     print_blob=True,
 )
 settings.load_profile(os.environ.get("JAXAPIC_HYPOTHESIS_PROFILE", "jaxapic"))
+
+
+def pytest_sessionfinish(session):
+    if not hasattr(session.config, "workerinput"):  # the controller, after every worker is done
+        shutil.rmtree(COMPILATION_CACHE, ignore_errors=True)
 
 # Non-square grids with non-zero origins, so axis-order and origin mistakes show.
 GRIDS = {

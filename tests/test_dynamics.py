@@ -161,14 +161,14 @@ def test_vibrating_bar_keeps_its_amplitude_with_apic_not_pic():
 
 # An elastic disk (ball) in free space, no walls: it spins, shears and compresses
 # (v = u + A (x - c), C = A), fixed-corotated with nu = 0.3, c dt / dx = 0.37, 100 steps; every
-# scheme, kernel and dimension appears (the affine schemes with both smooth kernels), each run
+# scheme, kernel and dimension appears (apic with both smooth kernels, rpic and mls_mpm with the
+# cubic one: tests/test_angular_momentum.py has every affine scheme x kernel), each run
 # with and without gravity in one vmapped compile. The linear-kernel affine L is
 # tests/test_angular_momentum.py's. FLIP and PIC/FLIP with the linear kernel are left out: with
 # elastic forces they blow up here within 60-80 steps (the linear kernel's cell-crossing noise,
 # undamped).
 FREE_CASES = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadratic", 2),
-              ("apic", "quadratic", 2), ("apic", "cubic", 2), ("rpic", "quadratic", 2), ("rpic", "cubic", 2),
-              ("mls_mpm", "quadratic", 2), ("mls_mpm", "cubic", 2),
+              ("apic", "quadratic", 2), ("apic", "cubic", 2), ("rpic", "cubic", 2), ("mls_mpm", "cubic", 2),
               ("pic", "linear", 3), ("apic", "quadratic", 3), ("mls_mpm", "cubic", 3)]
 AFFINE = ("apic", "rpic", "mls_mpm")
 FREE_STEPS = 100
@@ -278,7 +278,13 @@ SMALL_DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.
                "time.steps=120"]
 
 
-@pytest.mark.parametrize("scheme", list(SCHEMES))
+# every scheme keeps momentum in the free-body runs above; through an impact, flip (the noisiest)
+# and mls_mpm (the other force form) in make test, every scheme in make test-all
+IMPACT_SCHEMES = ("flip", "mls_mpm")
+
+
+@pytest.mark.parametrize("scheme", [pytest.param(n, marks=[] if n in IMPACT_SCHEMES else pytest.mark.slow)
+                                    for n in SCHEMES])
 def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
     """No gravity, no walls: internal forces sum to zero on the grid, so momentum is conserved to
     round-off at every step, through the impact."""
@@ -324,7 +330,6 @@ def test_same_config_and_seed_give_identical_files(tmp_path):
                 np.testing.assert_array_equal(a[group][name][()], b[group][name][()])
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_mpm88_float32_agrees_with_float64():
     runs = {p: experiment("mpm88", f"precision={p}", "time.steps=100").run() for p in ("float32", "float64")}
     x32, x64 = (runs[p].frames["x"][-1] for p in ("float32", "float64"))

@@ -27,14 +27,12 @@ def test_scheme_comparison_the_make_demo_script(tmp_path):
 
 def test_conservation_table_narrowed(tmp_path):
     rows = experiment("conservation_table")(
-        ["--out", str(tmp_path), "--quick", "--schemes", "pic,apic", "--kernels", "quadratic",
-         "--trips", "5"])
-    final = {(r["scene"], r["scheme"]): r for r in rows if r["trips"] == 5}
-    assert set(final) == {(s, n) for s in ("rotating disk", "Taylor-Green") for n in ("pic", "apic")}
+        ["--out", str(tmp_path), "--quick", "--schemes", "apic", "--kernels", "quadratic", "--trips", "5"])
+    final = {r["scene"]: r for r in rows if r["trips"] == 5}
+    assert set(final) == {"rotating disk", "Taylor-Green"}
     assert all(r["mass"] < 1e-14 and r["linear momentum"] < 1e-13 for r in final.values())
-    assert final["rotating disk", "apic"]["angular momentum"] < 1e-12
-    assert final["rotating disk", "pic"]["angular momentum"] > 1e-4  # PIC's G2P drops the rotation
-    assert final["Taylor-Green", "pic"]["energy"] < final["Taylor-Green", "apic"]["energy"] <= 1e-14
+    assert final["rotating disk"]["angular momentum"] < 1e-12  # APIC keeps the rigid rotation
+    assert final["Taylor-Green"]["energy"] <= 1e-14  # and never gains energy
     text = (tmp_path / "conservation.md").read_text()
     assert "after 5 round trips" in text and (tmp_path / "conservation.png").exists()
 

@@ -3,6 +3,7 @@ physics tests (hydrostatics, Taylor-Green, the Martin & Moyce dam break) and gra
 
 import runpy
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -282,6 +283,19 @@ def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     assert np.all(np.asarray(residual) <= 1e-8), residual
 
 
+def test_a_3d_tank_at_rest_stays_at_rest():
+    """The same balance in 3D (apic, a 6 x 3 x 6-cell tank in 8^3 cells, 30 steps), through
+    `jaxapic.experiment`'s run loop: the 3D incompressible step, extrapolation and PCG included."""
+    exp = experiment("hydrostatic_tank", "grid.shape=[9,9,9]", "grid.dx=0.125", "grid.origin=[0,0,0]",
+                     "boundary.thickness=1", "physics.gravity=[0,-9.8,0]", "scene.lo=[0.125,0.125,0.125]",
+                     "scene.hi=[0.875,0.5,0.875]", "time.steps=30", "time.save_every=30")
+    run = exp.run()
+    v, t = run.frames["v"][-1], run.diagnostics["time"][-1]
+    assert np.max(np.linalg.norm(v, axis=-1)) / (9.8 * t) <= 1e-8
+    assert np.all(run.diagnostics["pressure_converged"][1:] == 1)
+    assert np.max(run.diagnostics["divergence"]) <= 1e-9
+
+
 def test_taylor_green_apic_keeps_far_more_energy_than_pic():
     """The inviscid Taylor-Green vortex in a closed free-slip box, 32 x 32 cells, 80 steps of
     dt = 0.0125 (t = 1). Measured KE(t) / KE(0): apic 0.69, pic 0.016 (the 64 x 64 config, 160
@@ -333,8 +347,8 @@ SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=20"]
 @pytest.mark.parametrize("config, overrides, wrt", [
     ("taylor_green_vortex", ["scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]", "time.dt=0.02"],
      ["scene.amplitude", "time.dt"]),
-    pytest.param("dam_break", ["grid.shape=[33,17]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
-                               "scene.size=[0.25,0.3]"], ["physics.gravity"], marks=pytest.mark.slow),
+    ("dam_break", ["grid.shape=[33,17]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
+                   "scene.size=[0.25,0.3]"], ["physics.gravity"]),
 ], ids=["taylor_green", "dam_break"])
 def test_gradients_through_the_pressure_solve_match_finite_differences(config, overrides, wrt):
     """20 incompressible steps, reverse mode through custom_linear_solve (implicit differentiation
@@ -354,14 +368,21 @@ def test_gradients_through_the_pressure_solve_match_finite_differences(config, o
         assert error < 1e-9, (key, error)
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
-def test_incompressible_state_checkpoints_and_reports_the_solver(tmp_path):
-    """The pressure stats are part of the State (checkpointed, restored) and of the output file."""
-    out = tmp_path / "r.h5"
-    args = ["run", "configs/sloshing_tank.toml", "--set", "time.steps=20", "--out", str(out), "--quiet"]
-    assert main(args) == 0
+def test_incompressible_state_carries_the_solver_stats_and_runs_are_deterministic(tmp_path):
+    """The pressure stats are part of the State (written to the file's /state) and of the
+    diagnostics, and two identical runs give identical files (checkpoint and resume of an
+    incompressible run: tests/test_resume.py)."""
+    args = ["run", "configs/sloshing_tank.toml", "--set", "grid.shape=[33,17]", "--set", "grid.dx=0.03125",
+            "--set", "time.steps=20", "--set", "time.save_every=10", "--quiet"]
+    out = tmp_path / "a.h5"
+    assert main([*args, "--out", str(out)]) == 0
     run = jaxapic.io.read_run(out)
     d = run["diagnostics"]
     assert np.all(d["pressure_converged"][1:] == 1) and np.all(d["pressure_iterations"][1:] > 0)
     assert np.all(d["pressure_residual"][1:] <= 1e-8)
     assert {"pressure/iterations", "pressure/residual", "pressure/converged"} <= set(run["state"])
+    assert main([*args, "--out", str(tmp_path / "b.h5")]) == 0
+    with h5py.File(tmp_path / "a.h5") as a, h5py.File(tmp_path / "b.h5") as b:
+        for group in ("diagnostics", "frames"):
+            for name in a[group]:
+                np.testing.assert_array_equal(a[group][name][()], b[group][name][()])

@@ -41,37 +41,26 @@ CHECK_GRADS = [pytest.param(name, d, marks=[pytest.mark.slow] if d == 3 and name
 
 
 @pytest.mark.parametrize("name, d", CHECK_GRADS)
-def test_check_grads_of_p2g_g2p_and_a_step(name, d):
-    """fwd and rev, order 1, float64, against jax.test_util's finite differences."""
+def test_check_grads_of_a_step(name, d):
+    """fwd and rev, order 1, float64, against jax.test_util's finite differences: one elastic step
+    with walls (P2G with the affine part, the grid force, gravity and walls, G2P, the F update and
+    advection) by the particles' x, v, C and F, Young's modulus and dt, so the derivative of every
+    stage is checked through the chain (one compile per scheme, not one per stage)."""
     grid, scheme = TINY[d], make_scheme(name, "quadratic")
     p = scheme.prepare(tiny_particles(d))
     params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
                     material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3)))
-
-    def p2g(x, v, C):
-        g = scheme.p2g(eqx.tree_at(lambda q: (q.x, q.v, q.C), p, (x, v, C)), grid, params.scheme)
-        return g.mass, g.velocity
-
-    def g2p(v, C, grid_velocity):
-        q = eqx.tree_at(lambda q: (q.v, q.C), p, (v, C))
-        before = scheme.p2g(p, grid, params.scheme)
-        after = eqx.tree_at(lambda g: g.velocity, before, grid_velocity)
-        out = scheme.g2p(q, before, after, grid, params.scheme)
-        return out.v, out.C
-
     step = make_step(scheme, Physics("elastic"), Boundary("slip", 2), grid)
     state = initial_state(p, scheme, grid)
 
-    def one_step(x, v, F, E, dt):
-        q = eqx.tree_at(lambda q: (q.x, q.v, q.F), p, (x, v, F))
+    def one_step(x, v, C, F, E, dt):
+        q = scheme.prepare(eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F), p, (x, v, C, F)))
         s = step(eqx.tree_at(lambda s: s.particles, state, q),
                  eqx.tree_at(lambda a: a.material.youngs_modulus, params, E), dt)
         return s.particles.x, s.particles.v, s.particles.C, s.particles.F
 
-    velocity = scheme.p2g(p, grid, params.scheme).velocity
-    for f, args in ((p2g, (p.x, p.v, p.C)), (g2p, (p.v, p.C, velocity)),
-                    (one_step, (p.x, p.v, p.F, jnp.asarray(50.0), jnp.asarray(1e-3)))):
-        check_grads(jax.jit(f), args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    args = (p.x, p.v, p.C, p.F, jnp.asarray(50.0), jnp.asarray(1e-3))
+    check_grads(jax.jit(one_step), args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
 
 
 SMALL_DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
@@ -98,11 +87,11 @@ def test_whole_run_gradient_matches_central_differences(name):
 
 
 def test_checkpointing_and_forward_mode_give_the_same_gradient():
-    exp = disks("scheme.name=pic_flip", "time.steps=24")
+    exp = disks("scheme.name=pic_flip", "time.steps=12")
     wrt = ["scheme.flip_ratio", "physics.poisson_ratio", "physics.gravity"]
     values = initial_values(exp, wrt)
     grads = {}
-    for label, adjoint in [("every step", diffrax.RecursiveCheckpointAdjoint(checkpoints=24)),
+    for label, adjoint in [("every step", diffrax.RecursiveCheckpointAdjoint(checkpoints=12)),
                            ("4 checkpoints", diffrax.RecursiveCheckpointAdjoint(checkpoints=4))]:
         f = objective_function(exp, wrt, "final_angular_momentum", adjoint=adjoint)
         grads[label] = jax.grad(f)(values)

@@ -43,15 +43,20 @@ def _datasets(path):
         return read_group(f), dict(f.attrs)
 
 
-@pytest.mark.parametrize("where, k, precision", [
-    pytest.param("after_checkpoint", 3, "float64", marks=pytest.mark.slow),  # the simpler case: test-all
-    ("before_checkpoint", 4, "float32"),  # the file holds rows past its last checkpoint
-])
-def test_resume_after_kill_is_bit_identical(tmp_path, capsys, where, k, precision):
-    settings = ["time.steps=47", "time.save_every=10", "grid.shape=[32,32]", "grid.dx=0.03125",
-                "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14",
-                f"precision={precision}"]
-    args = ["run", CONFIG, *(a for s in settings for a in ("--set", s)), "--quiet"]
+DISKS = ["time.steps=47", "time.save_every=10", "grid.shape=[32,32]", "grid.dx=0.03125",
+         "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14"]
+# an incompressible run: its State carries the pressure solve's stats as well
+SLOSHING = ["time.steps=47", "time.save_every=10", "grid.shape=[33,17]", "grid.dx=0.03125"]
+
+
+@pytest.mark.parametrize("config, settings, where, k, precision", [
+    (CONFIG, DISKS, "before_checkpoint", 4, "float64"),  # the file holds rows past its last checkpoint
+    ("configs/sloshing_tank.toml", SLOSHING, "after_checkpoint", 3, "float64"),
+    pytest.param(CONFIG, DISKS, "after_checkpoint", 3, "float32", marks=pytest.mark.slow),
+], ids=["disks-float64", "sloshing-float64", "disks-float32"])
+def test_resume_after_kill_is_bit_identical(tmp_path, capsys, config, settings, where, k, precision):
+    settings = [*settings, f"precision={precision}"]
+    args = ["run", config, *(a for s in settings for a in ("--set", s)), "--quiet"]
     full = tmp_path / "full.h5"
     assert main([*args, "--out", str(full)]) == 0
     cut = tmp_path / "cut.h5"

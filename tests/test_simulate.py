@@ -96,7 +96,8 @@ def test_nan_stops_the_run_at_the_end_of_its_frame_interval(monkeypatch):
     params = Params(gravity=jnp.zeros(2), material=MaterialParams(jnp.asarray(1e4), jnp.asarray(0.3)))
     lengths = []
     real_advance = simulate_module._advance
-    monkeypatch.setattr(simulate_module, "_advance", lambda *a: (lengths.append(a[7]), real_advance(*a))[1])
+    monkeypatch.setattr(simulate_module, "_advance",
+                        lambda *a: (lengths.append(int(a[7])), real_advance(*a))[1])  # a[7]: the length
     with pytest.raises(NonFiniteError, match=r"step (\d+) .*not finite") as err:
         simulate(scheme, Physics("elastic"), Boundary("none"), GRID, p, params, 0.05, 5000, save_every=4)
     failed_at = int(re.search(r"step (\d+)", str(err.value)).group(1))

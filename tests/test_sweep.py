@@ -60,7 +60,6 @@ def test_bad_sweeps_fail_before_any_run(tmp_path, capsys, over, message):
     assert not out.exists()
 
 
-@pytest.mark.slow  # a subprocess with two host devices: make test-all
 def test_sweep_shards_over_several_devices(tmp_path):
     """With two (host) devices the batch of three is padded to four and sharded; the results
     match the one-device sweep."""

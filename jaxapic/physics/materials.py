@@ -74,7 +74,7 @@ def closest_rotation_3d(F: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
         B = jnp.stack([jnp.stack(row) for row in rows])
         return B / jnp.trace(B)
 
-    B = jax.lax.fori_loop(0, ROTATION_SQUARINGS, square, B, unroll=True)
+    B = jax.lax.fori_loop(0, ROTATION_SQUARINGS, square, B)
     q = B[:, jnp.argmax(jnp.diagonal(B))]
     return _quaternion_rotation(q / jnp.linalg.norm(q))
 
