@@ -1,4 +1,5 @@
-"""The dynamics step: materials, walls, MLS-MPM, advection, validated against analytic answers."""
+"""The dynamics step: walls, MLS-MPM, advection, validated against analytic answers (the materials' own
+checks are tests/test_materials.py)."""
 
 from __future__ import annotations
 
@@ -18,66 +19,16 @@ from jaxapic.config import load_config
 from jaxapic.diagnostics import momentum_scales, total_energy
 from jaxapic.experiment import build
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import (
-    FixedCorotated,
-    MaterialParams,
-    NeoHookean,
-    WeaklyCompressibleFluid,
-    lame_parameters,
-    polar_rotation,
-)
+from jaxapic.physics.materials import MaterialParams, lame_parameters
 from jaxapic.schemes import SchemeParams
 from jaxapic.simulate import observe, solve
 from jaxapic.step import Params, Physics, initial_state, make_step
 
-MATERIALS = {"fixed_corotated": FixedCorotated(), "neo_hookean": NeoHookean(),
-             "fluid_wc": WeaklyCompressibleFluid()}
 PARAMS = MaterialParams(jnp.asarray(1000.0), jnp.asarray(0.3), jnp.asarray(400.0))
 
 
 def experiment(config: str, *overrides: str):
     return build(load_config(f"configs/{config}.toml", list(overrides)))
-
-
-# --- materials -----------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("d", [2, 3])
-def test_polar_rotation_is_a_rotation_and_symmetrises(d):
-    F = jnp.eye(d) + 0.3 * jax.random.normal(jax.random.key(d), (d, d))
-    R = polar_rotation(F)
-    np.testing.assert_allclose(R @ R.T, np.eye(d), atol=1e-12)
-    S = R.T @ F
-    np.testing.assert_allclose(S, S.T, atol=1e-12)
-    assert np.linalg.det(R) > 0
-
-
-@pytest.mark.parametrize("name", MATERIALS)
-@pytest.mark.parametrize("d", [2, 3])
-def test_stress_free_at_rest_with_finite_derivatives(name, d):
-    """At F = I, J = 1 (and at repeated singular values) stress vanishes and its derivatives are
-    finite: no SVD division by sigma_i - sigma_j."""
-    m = MATERIALS[name]
-    eye = jnp.eye(d)
-    np.testing.assert_allclose(m.kirchhoff_stress(eye, 1.0, PARAMS), 0, atol=1e-12)
-    for F in (eye, jnp.diag(jnp.array([1.2, 1.2, 0.9][:d]))):
-        dtau = jax.jacfwd(lambda F: m.kirchhoff_stress(F, 1.0, PARAMS))(F)
-        assert np.all(np.isfinite(dtau))
-        assert np.all(np.isfinite(jax.grad(lambda F: m.energy_density(F, 1.0, PARAMS))(F)))
-
-
-@pytest.mark.parametrize("d", [2, 3])
-def test_first_piola_matches_closed_forms(d):
-    F = jnp.eye(d) + 0.2 * jax.random.normal(jax.random.key(7), (d, d))
-    mu, lam = lame_parameters(PARAMS.youngs_modulus, PARAMS.poisson_ratio)
-    J, FinvT = jnp.linalg.det(F), jnp.linalg.inv(F).T
-    fcr = 2 * mu * (F - polar_rotation(F)) + lam * (J - 1) * J * FinvT
-    nh = mu * (F - FinvT) + lam * jnp.log(J) * FinvT
-    for material, P in ((FixedCorotated(), fcr), (NeoHookean(), nh)):
-        np.testing.assert_allclose(jax.grad(material.energy_density)(F, 1.0, PARAMS), P, rtol=1e-10)
-        np.testing.assert_allclose(material.kirchhoff_stress(F, 1.0, PARAMS), P @ F.T, rtol=1e-10)
-    tau = WeaklyCompressibleFluid().kirchhoff_stress(F, 0.9, PARAMS)
-    np.testing.assert_allclose(tau, 400.0 * (0.9 - 1) * np.eye(d), rtol=1e-12)
 
 
 # --- boundaries ----------------------------------------------------------------------------------

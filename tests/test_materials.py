@@ -9,6 +9,7 @@ function takes a batch of 8 F, so it compiles once per dimension.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -16,6 +17,7 @@ from jaxapic.physics.materials import (
     FixedCorotated,
     MaterialParams,
     NeoHookean,
+    WeaklyCompressibleFluid,
     lame_parameters,
     polar_rotation,
 )
@@ -201,3 +203,38 @@ def test_neo_hookean_piola_matches_closed_form(d):
     FinvT = np.swapaxes(np.linalg.inv(F), 1, 2)
     expected = MU * (F - FinvT) + LAM * np.log(np.linalg.det(F))[:, None, None] * FinvT
     np.testing.assert_allclose(neo_hookean_piola(F), expected, rtol=1e-10, atol=1e-10 * MU)
+
+
+# --- every material: stress-free at rest, Kirchhoff stress tau = P F^T, fluid_wc's tau -------------
+
+MATERIALS = {"fixed_corotated": FixedCorotated(), "neo_hookean": NeoHookean(),
+             "fluid_wc": WeaklyCompressibleFluid()}
+MODERATE = MaterialParams(jnp.asarray(1000.0), jnp.asarray(0.3), jnp.asarray(400.0))
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+@pytest.mark.parametrize("d", [2, 3])
+def test_stress_free_at_rest_with_finite_derivatives(name, d):
+    """At F = I, J = 1 (and at repeated singular values) stress vanishes and its derivatives are
+    finite: no SVD division by sigma_i - sigma_j."""
+    m = MATERIALS[name]
+    eye = jnp.eye(d)
+    np.testing.assert_allclose(m.kirchhoff_stress(eye, 1.0, MODERATE), 0, atol=1e-12)
+    for F in (eye, jnp.diag(jnp.array([1.2, 1.2, 0.9][:d]))):
+        dtau = jax.jacfwd(lambda F: m.kirchhoff_stress(F, 1.0, MODERATE))(F)
+        assert np.all(np.isfinite(dtau))
+        assert np.all(np.isfinite(jax.grad(lambda F: m.energy_density(F, 1.0, MODERATE))(F)))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_first_piola_matches_closed_forms(d):
+    F = jnp.eye(d) + 0.2 * jax.random.normal(jax.random.key(7), (d, d))
+    mu, lam = lame_parameters(MODERATE.youngs_modulus, MODERATE.poisson_ratio)
+    J, FinvT = jnp.linalg.det(F), jnp.linalg.inv(F).T
+    fcr = 2 * mu * (F - polar_rotation(F)) + lam * (J - 1) * J * FinvT
+    nh = mu * (F - FinvT) + lam * jnp.log(J) * FinvT
+    for material, P in ((FixedCorotated(), fcr), (NeoHookean(), nh)):
+        np.testing.assert_allclose(jax.grad(material.energy_density)(F, 1.0, MODERATE), P, rtol=1e-10)
+        np.testing.assert_allclose(material.kirchhoff_stress(F, 1.0, MODERATE), P @ F.T, rtol=1e-10)
+    tau = WeaklyCompressibleFluid().kirchhoff_stress(F, 0.9, MODERATE)
+    np.testing.assert_allclose(tau, 400.0 * (0.9 - 1) * np.eye(d), rtol=1e-12)
