@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install demo test test-all lint bench bench-gpu clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,12 @@ $(BENCH_STAMP): $(STAMP)
 # the suite of benchmarks/__main__.py with the Taichi and Warp peers: tables, benchmarks/results.md
 bench: $(BENCH_STAMP)
 	$(BIN)/python -m benchmarks --peers
+
+# on a machine with an NVIDIA GPU: the float32 scatter-add workaround measured, benchmarks/results-gpu.md
+# (docs/gpu.md; installs the cuda extra first)
+bench-gpu: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test,cuda]'
+	$(BIN)/python -m benchmarks.gpu
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
