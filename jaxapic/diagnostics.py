@@ -40,13 +40,15 @@ def particle_diagnostics(particles: Particles, grid: Grid, kernel: Kernel,
         if inertia is None:
             inertia = inertia_diagonal(particles.x, grid, kernel)[:, None, :]  # the same for every row
         B = C * _wide(inertia)  # C_p D_p with D_p diagonal per row
-    m_ = m[:, None] if grid.ndim == 3 else m
+    x, v, C, B = x.T, v.T, jnp.moveaxis(C, 0, -1), jnp.moveaxis(B, 0, -1)  # rows: components lead
+    d = grid.ndim
     return {
         "mass": jnp.sum(m),
-        "linear_momentum": jnp.sum(m[:, None] * v, axis=0),
-        "angular_momentum": jnp.sum(m_ * (cross(x, v) + axial(B)), axis=0),
-        "kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(v * v, axis=-1)),
-        "affine_kinetic_energy": 0.5 * jnp.sum(m * jnp.sum(C * B, axis=(-1, -2))),
+        "linear_momentum": jnp.stack([jnp.sum(m * va) for va in v]),
+        "angular_momentum": jnp.sum(m * (cross(x, v) + axial(B)), axis=-1),
+        "kinetic_energy": 0.5 * jnp.sum(m * sum(va * va for va in v)),
+        "affine_kinetic_energy": 0.5 * jnp.sum(m * sum(C[a, b] * B[a, b] for a in range(d)
+                                                       for b in range(d))),
     }
 
 
@@ -68,7 +70,7 @@ def momentum_scales(particles: Particles) -> dict[str, float]:
 
 def grid_kinetic_energy(state: GridState) -> Float[Array, ""]:
     """sum_i 1/2 m_i |v_i|^2, accumulated in float64 when x64 is enabled."""
-    return 0.5 * jnp.sum(_wide(state.mass)[..., None] * _wide(state.velocity) ** 2)
+    return state.rows().kinetic_energy()
 
 
 def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..."]]:
@@ -81,6 +83,6 @@ def grid_diagnostics(state: GridState, grid: Grid) -> dict[str, Float[Array, "..
     return {
         "mass": jnp.sum(m),
         "linear_momentum": jnp.sum(p, axis=0),
-        "angular_momentum": jnp.sum(cross(x, p), axis=0),
+        "angular_momentum": jnp.sum(cross(x.T, p.T), axis=-1),
         "kinetic_energy": grid_kinetic_energy(GridState(m, v)),
     }

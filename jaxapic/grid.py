@@ -96,3 +96,30 @@ class GridState(eqx.Module):
     def momentum(self) -> Float[Array, "*shape d"]:
         """Node momentum m_i v_i, shape (*shape, d)."""
         return self.mass[..., None] * self.velocity
+
+    def rows(self) -> GridRows:
+        """The component-major layout of the step (`GridRows`)."""
+        return GridRows(self.mass, jnp.moveaxis(self.velocity, -1, 0))
+
+
+class GridRows(eqx.Module):
+    """`GridState` in the component-major layout the step computes in: each velocity component a
+    contiguous field of the grid's shape.
+
+    Attributes:
+        mass: node mass m_i, (*shape,).
+        velocity: node velocity, (d, *shape); 0 where mass is 0.
+    """
+
+    mass: Float[Array, "*shape"]
+    velocity: Float[Array, " d *shape"]
+
+    def state(self) -> GridState:
+        """The public layout, velocity (*shape, d)."""
+        return GridState(self.mass, jnp.moveaxis(self.velocity, 0, -1))
+
+    def kinetic_energy(self) -> Float[Array, ""]:
+        """sum_i 1/2 m_i |v_i|^2, accumulated in float64 when x64 is enabled."""
+        wide = jnp.result_type(float)
+        speed2 = sum(u.astype(wide) ** 2 for u in self.velocity)
+        return 0.5 * jnp.sum(self.mass.astype(wide) * speed2)

@@ -16,11 +16,12 @@ particles carry between steps as B_p grad w_ip and never divides (``Particles.B`
 
 from __future__ import annotations
 
+import functools
 import itertools
+import operator
 from dataclasses import dataclass
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -55,12 +56,13 @@ class Kernel:
         """D_p^-1 in units of 1/dx^2 when it is a constant multiple of I, else None (linear)."""
         return {2: 4.0, 3: 3.0}.get(self.order)
 
-    def weights_1d(self, f: Float[Array, "..."]) -> Float[Array, "... k"]:
-        """Weights of the ``support`` nodes along one axis; f = X - first node, in grid units."""
+    def weights_1d(self, f: Float[Array, "..."], axis: int = -1) -> Float[Array, "... k"]:
+        """Weights of the ``support`` nodes along one axis, stacked on `axis`; f = X - first node, in
+        grid units."""
         if self.order == 1:
-            return jnp.stack([1 - f, f], axis=-1)
+            return jnp.stack([1 - f, f], axis=axis)
         if self.order == 2:
-            return jnp.stack([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1) ** 2, 0.5 * (f - 0.5) ** 2], -1)
+            return jnp.stack([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1) ** 2, 0.5 * (f - 0.5) ** 2], axis)
         r1, s2 = f - 1, 2 - f  # distances to the two inner nodes, both in [0, 1]
         return jnp.stack(
             [
@@ -69,19 +71,19 @@ class Kernel:
                 0.5 * s2**3 - s2**2 + 2 / 3,
                 (f - 1) ** 3 / 6,
             ],
-            axis=-1,
+            axis=axis,
         )
 
-    def dweights_1d(self, f: Float[Array, "..."]) -> Float[Array, "... k"]:
-        """Derivatives of `weights_1d` with respect to f (grid units)."""
+    def dweights_1d(self, f: Float[Array, "..."], axis: int = -1) -> Float[Array, "... k"]:
+        """Derivatives of `weights_1d` with respect to f (grid units), stacked on `axis`."""
         if self.order == 1:
-            return jnp.stack([-jnp.ones_like(f), jnp.ones_like(f)], axis=-1)
+            return jnp.stack([-jnp.ones_like(f), jnp.ones_like(f)], axis=axis)
         if self.order == 2:
-            return jnp.stack([f - 1.5, -2 * (f - 1), f - 0.5], axis=-1)
+            return jnp.stack([f - 1.5, -2 * (f - 1), f - 0.5], axis=axis)
         r1, s2 = f - 1, 2 - f
         return jnp.stack(
             [-0.5 * (2 - f) ** 2, 1.5 * r1**2 - 2 * r1, -(1.5 * s2**2 - 2 * s2), 0.5 * (f - 1) ** 2],
-            axis=-1,
+            axis=axis,
         )
 
     def inertia_1d(self, f: Float[Array, "..."]) -> Float[Array, "..."]:
@@ -111,24 +113,49 @@ def get_kernel(name: str | Kernel) -> Kernel:
 
 
 class Stencil(eqx.Module):
-    """The grid nodes a batch of particles touches, s = support**d nodes each.
+    """The grid nodes a batch of particles touches, s = support**d nodes each, in the order of
+    `Kernel.offsets` (row-major over the support^d block).
+
+    Particles are on the minor axis: every per-(particle, node) quantity is stored (s, n), and a
+    vector one component-major, (d, s, n). The transfers are then elementwise arithmetic on
+    contiguous (n,) rows and sums over the node axis, which XLA fuses into a few loops (no
+    small-matrix contractions, no (n, s, d) tensors with a tiny minor axis).
 
     Attributes:
-        node: node multi-indices, (n, s, d) int32.
-        flat: row-major flat node indices, (n, s) int32; ``grid.num_nodes`` for nodes outside the
+        base: the first stencil node along each axis, (d, n) int32 (node = base + offset).
+        flat: row-major flat node indices, (s, n) int32; ``grid.num_nodes`` for nodes outside the
             grid, so scatters with mode="drop" and gathers with mode="fill" ignore them.
-        weight: w_ip, (n, s).
-        grad: grad w_ip, (n, s, d), 1/length.
-        dpos: d_ip = x_i - x_p, (n, s, d), length.
-        inertia: diagonal of D_p = sum_i w_ip d_ip d_ip^T, (n, d), length^2.
+        weight: w_ip, (s, n).
+        grad: grad w_ip, (d, s, n), 1/length.
+        dpos: d_ip = x_i - x_p, (d, s, n), length.
+        inertia: diagonal of D_p = sum_i w_ip d_ip d_ip^T, (d, n), length^2.
+        support: nodes per axis (static).
     """
 
-    node: Int[Array, "n s d"]
-    flat: Int[Array, "n s"]
-    weight: Float[Array, "n s"]
-    grad: Float[Array, "n s d"]
-    dpos: Float[Array, "n s d"]
-    inertia: Float[Array, "n d"]
+    base: Int[Array, "d n"]
+    flat: Int[Array, "s n"]
+    weight: Float[Array, "s n"]
+    grad: Float[Array, "d s n"]
+    dpos: Float[Array, "d s n"]
+    inertia: Float[Array, "d n"]
+    support: int = eqx.field(static=True)
+
+    @property
+    def node(self) -> Int[Array, "n s d"]:
+        """Node multi-indices of every stencil node, (n, s, d)."""
+        d = self.base.shape[0]
+        offsets = np.array(list(itertools.product(range(self.support), repeat=d)), dtype=np.int32)
+        return self.base.T[:, None, :] + offsets
+
+
+def sum_over_nodes(values: Float[Array, "... s n"], support: int) -> Float[Array, "... n"]:
+    """sum_i over the stencil nodes (axis -2) as elementwise sums of contiguous rows: the s/k
+    (k, n) blocks of `stencil_rows` first, then the k rows (k = `support`). XLA:CPU fuses it
+    into one loop, where a reduction over a short major axis is many times slower."""
+    s, n = values.shape[-2:]
+    blocks = values.reshape(*values.shape[:-2], s // support, support, n)
+    total = functools.reduce(operator.add, [blocks[..., j, :, :] for j in range(s // support)])
+    return functools.reduce(operator.add, [total[..., r, :] for r in range(support)])
 
 
 def cell_coordinates(x: Float[Array, "... d"], grid: Grid, kernel: Kernel):
@@ -139,45 +166,62 @@ def cell_coordinates(x: Float[Array, "... d"], grid: Grid, kernel: Kernel):
     return base, X - base
 
 
-def _stencil_one(x: Float[Array, " d"], grid: Grid, kernel: Kernel, offsets: np.ndarray):
-    d = grid.ndim
-    base, f = cell_coordinates(x, grid, kernel)  # (d,) each
-    w1 = kernel.weights_1d(f)  # (d, k)
-    dw1 = kernel.dweights_1d(f) / grid.dx
-    axes = np.arange(d)
-    w_axes = w1[axes, offsets]  # (s, d): weight of each stencil node along each axis
-    dw_axes = dw1[axes, offsets]
-    weight = jnp.prod(w_axes, axis=-1)
-    eye = np.eye(d, dtype=bool)
-    others = jnp.prod(jnp.where(eye, 1.0, w_axes[:, None, :]), axis=-1)  # (s, d): prod_{b != a}
-    grad = dw_axes * others
-    dpos = (offsets - f) * grid.dx
-    node = base.astype(jnp.int32) + offsets
-    inertia = kernel.inertia_1d(f) * grid.dx**2
-    return node, weight, grad, dpos, inertia
-
-
-def flat_node_index(node: Int[Array, "... d"], grid: Grid) -> Int[Array, "..."]:
-    """Row-major flat index of node multi-indices; ``grid.num_nodes`` where outside the grid."""
-    shape = jnp.asarray(grid.shape, jnp.int32)
-    inside = jnp.all((node >= 0) & (node < shape), axis=-1)
-    strides = np.cumprod((1,) + grid.shape[:0:-1])[::-1].astype(np.int32)
-    flat = jnp.sum(node * strides, axis=-1)
-    return jnp.where(inside, flat, grid.num_nodes)
-
-
 def stencil(x: Float[Array, "n d"], grid: Grid, kernel: Kernel) -> Stencil:
-    """Stencils of all particles at positions x, (n, d), on `grid` with `kernel`."""
+    """Stencils of all particles at positions x, (n, d), on `grid` with `kernel` (`stencil_rows`)."""
     if x.ndim != 2 or x.shape[1] != grid.ndim:
         raise ValueError(
             f"particle positions have shape {tuple(x.shape)}; expected (n, {grid.ndim}) "
             f"for a {grid.ndim}D grid of shape {list(grid.shape)}"
         )
-    offsets = kernel.offsets(grid.ndim)
-    node, weight, grad, dpos, inertia = jax.vmap(
-        lambda xp: _stencil_one(xp, grid, kernel, offsets)
-    )(x)
-    return Stencil(node, flat_node_index(node, grid), weight, grad, dpos, inertia)
+    return stencil_rows(x.T, grid, kernel)
+
+
+def stencil_rows(x: Float[Array, "d n"], grid: Grid, kernel: Kernel) -> Stencil:
+    """Stencils of all particles at positions x given component-major, (d, n).
+
+    Written as XLA:CPU runs it fastest and compiles it in bounded time: per axis the k = support
+    weights, derivatives and node indices are (k, n) arrays; a static Python loop over the
+    k^(d-1) nodes of the leading axes builds each one's (k, n) block along the last axis by
+    elementwise arithmetic, and the blocks are concatenated to (s, n). (A broadcast over the whole
+    (k, ..., k, n) block reshaped to (s, n) computes the same values and measured 2-3x slower for
+    the whole step; one scalar row per node compiles 2.5x slower for 3D cubic, 64 nodes.)"""
+    d, k = grid.ndim, kernel.support
+    X = [(x[a] - grid.origin[a]) / grid.dx for a in range(d)]  # grid units, (n,) per axis
+    base = [jnp.floor(Xa - kernel.shift) for Xa in X]
+    f = [Xa - b for Xa, b in zip(X, base, strict=True)]
+    first = [b.astype(jnp.int32) for b in base]
+    w = [kernel.weights_1d(f[a], axis=0) for a in range(d)]  # (k, n) per axis
+    dw = [kernel.dweights_1d(f[a], axis=0) / grid.dx for a in range(d)]
+    steps = np.arange(k, dtype=np.int32)[:, None]
+    node = [first[a] + steps for a in range(d)]  # (k, n) per axis
+    inside = [(node[a] >= 0) & (node[a] < grid.shape[a]) for a in range(d)]
+    strides = np.cumprod((1,) + grid.shape[:0:-1])[::-1]
+    last = d - 1
+    weight, grad, dpos, flat = [], [[] for _ in range(d)], [[] for _ in range(d)], []
+    for lead in itertools.product(range(k), repeat=d - 1):  # the nodes of the leading axes
+        w_lead = [w[a][i] for a, i in enumerate(lead)]  # (n,) each
+        weight.append(functools.reduce(operator.mul, w_lead, w[last]))
+        for b in range(last):
+            others = [w_lead[a] for a in range(last) if a != b]
+            grad[b].append(functools.reduce(operator.mul, others, dw[b][lead[b]]) * w[last])
+            dpos[b].append(jnp.broadcast_to((lead[b] - f[b]) * grid.dx, (k, *f[b].shape)))
+        grad[last].append(functools.reduce(operator.mul, w_lead, dw[last]))
+        dpos[last].append((steps - f[last]) * grid.dx)
+        index = sum((node[a][i] * int(strides[a]) for a, i in enumerate(lead)),
+                    node[last] * int(strides[last]))
+        node_inside = functools.reduce(operator.and_, [inside[a][i] for a, i in enumerate(lead)],
+                                       inside[last])
+        flat.append(jnp.where(node_inside, index, grid.num_nodes))
+    blocks = lambda rows: jnp.concatenate(rows, axis=0)  # noqa: E731
+    return Stencil(
+        base=jnp.stack(first),
+        flat=blocks(flat),
+        weight=blocks(weight),
+        grad=jnp.stack([blocks(g) for g in grad]),
+        dpos=jnp.stack([blocks(p) for p in dpos]),
+        inertia=jnp.stack([kernel.inertia_1d(fa) for fa in f]) * grid.dx**2,
+        support=k,
+    )
 
 
 def inertia_diagonal(x: Float[Array, "n d"], grid: Grid, kernel: Kernel) -> Float[Array, "n d"]:

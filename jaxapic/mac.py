@@ -22,10 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .diagnostics import grid_kinetic_energy
-from .grid import Grid, GridState
-from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil
-from .particles import Particles
+from .grid import Grid, GridRows
+from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil, stencil_rows
+from .particles import Particles, from_rows, to_rows
 from .schemes.base import (
     GridSample,
     SchemeParams,
@@ -72,6 +71,10 @@ class MACGrid:
         """One stencil per velocity component, on that component's faces."""
         return tuple(stencil(x, g, kernel) for g in self.face_grids)
 
+    def stencils_rows(self, x: Float[Array, "d n"], kernel: Kernel) -> tuple[Stencil, ...]:
+        """`stencils` of positions given component-major, (d, n)."""
+        return tuple(stencil_rows(x, g, kernel) for g in self.face_grids)
+
     def inertia_rows(self, x: Float[Array, "n d"], kernel: Kernel) -> Float[Array, "n d d"]:
         """D_p per velocity component: row a is the diagonal of D_p on component a's faces."""
         return jnp.stack([inertia_diagonal(x, g, kernel) for g in self.face_grids], axis=-2)
@@ -94,45 +97,59 @@ class FaceState(eqx.Module):
     velocity: tuple
 
     def kinetic_energy(self, open_faces: tuple | None = None) -> Float[Array, ""]:
-        """sum_a sum_i 1/2 m_ia u_ia^2 (``diagnostics.grid_kinetic_energy`` of each component), over
+        """sum_a sum_i 1/2 m_ia u_ia^2 (``GridRows.kinetic_energy`` of each component), over
         the faces where `open_faces` (static bool masks, one per face grid: ``fluid.open_faces``)
         is set when given: the ghost values reflected into the wall layer are not the liquid's."""
         masks = (True,) * len(self.mass) if open_faces is None else open_faces
-        return sum(grid_kinetic_energy(GridState(jnp.where(is_open, m, 0), u[..., None]))
+        return sum(GridRows(jnp.where(is_open, m, 0), u[None]).kinetic_energy()
                    for m, u, is_open in zip(self.mass, self.velocity, masks, strict=True))
 
 
-def p2g(scheme: TransferScheme, particles: Particles, mac: MACGrid,
-        stencils: tuple[Stencil, ...] | None = None) -> FaceState:
-    """Particle-to-face transfer: per component a, (m u)_ia = sum_p w_iap (m_p v_pa + (Q_p d_iap)_a)
-    + (M_p grad w_iap)_a with the scheme's affine momenta (``TransferScheme.affine_momenta``)."""
+def p2g(scheme: TransferScheme, particles: Particles, mac: MACGrid) -> FaceState:
+    """Particle-to-face transfer of particles in the public layout (`p2g_rows`)."""
+    rows = to_rows(particles)
+    return p2g_rows(scheme, rows, mac, mac.stencils_rows(rows.x, scheme.kernel))
+
+
+def p2g_rows(scheme: TransferScheme, particles: Particles, mac: MACGrid,
+             stencils: tuple[Stencil, ...]) -> FaceState:
+    """Particle-to-face transfer of particles in the `to_rows` layout: per component a,
+    (m u)_ia = sum_p w_iap (m_p v_pa + (Q_p d_iap)_a) + (M_p grad w_iap)_a with the scheme's affine
+    momenta (``TransferScheme.affine_momenta``)."""
     with jax.named_scope(f"{scheme.name}_mac_p2g"):
-        stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
         affine, moment = scheme.affine_momenta(particles)
-        row = lambda Q, a: None if Q is None else Q[:, a:a + 1, :]  # noqa: E731
+        row = lambda Q, a: None if Q is None else Q[a:a + 1]  # noqa: E731
         faces = [
-            p2g_scatter(st, particles.mass, particles.v[:, a:a + 1], row(affine, a), g, row(moment, a))
+            p2g_scatter(st, particles.mass, particles.v[a:a + 1], row(affine, a), g, row(moment, a))
             for a, (st, g) in enumerate(zip(stencils, mac.face_grids, strict=True))
         ]
-        return FaceState(tuple(f.mass for f in faces), tuple(f.velocity[..., 0] for f in faces))
+        return FaceState(tuple(f.mass for f in faces), tuple(f.velocity[0] for f in faces))
 
 
 def face_sample(stencils: tuple[Stencil, ...], before: FaceState, after: FaceState) -> GridSample:
     """The `GridSample` of the face velocities: one block per component."""
-    return GridSample([(st, gather_from_nodes(u[..., None], st), gather_from_nodes(u0[..., None], st))
+    return GridSample([(st, gather_from_nodes(u[None], st), gather_from_nodes(u0[None], st))
                        for st, u, u0 in zip(stencils, after.velocity, before.velocity, strict=True)])
 
 
 def g2p(scheme: TransferScheme, particles: Particles, before: FaceState, after: FaceState, mac: MACGrid,
-        params: SchemeParams | None = None, stencils: tuple[Stencil, ...] | None = None) -> Particles:
-    """Face-to-particle transfer with the scheme's own G2P rule: new v (n, d) and C (n, d, d) (and B,
-    ``TransferScheme.g2p_sample``)."""
+        params: SchemeParams | None = None) -> Particles:
+    """Face-to-particle transfer with the scheme's own G2P rule, public layout (`g2p_rows`)."""
+    rows = to_rows(particles)
+    stencils = mac.stencils_rows(rows.x, scheme.kernel)
+    return from_rows(g2p_rows(scheme, rows, before, after, mac, params, stencils))
+
+
+def g2p_rows(scheme: TransferScheme, particles: Particles, before: FaceState, after: FaceState,
+             mac: MACGrid, params: SchemeParams | None, stencils: tuple[Stencil, ...]) -> Particles:
+    """Face-to-particle transfer of particles in the `to_rows` layout: new v (d, n) and C (d, d, n)
+    (and B, ``TransferScheme.g2p_sample``)."""
     with jax.named_scope(f"{scheme.name}_mac_g2p"):
-        stencils = mac.stencils(particles.x, scheme.kernel) if stencils is None else stencils
         return scheme.g2p_sample(particles, face_sample(stencils, before, after), params)
 
 
 def interpolate_velocity(velocity: tuple, x: Float[Array, "n d"], mac: MACGrid, kernel: Kernel):
     """The face velocity field at positions x, (n, d): component a interpolated from its faces."""
-    return GridSample([(st, gather_from_nodes(u[..., None], st), None)
-                       for st, u in zip(mac.stencils(x, kernel), velocity, strict=True)]).velocity()
+    stencils = mac.stencils_rows(x.T, kernel)
+    return GridSample([(st, gather_from_nodes(u[None], st), None)
+                       for st, u in zip(stencils, velocity, strict=True)]).velocity().T

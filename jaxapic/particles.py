@@ -59,6 +59,19 @@ class Particles(eqx.Module):
         return dataclasses.replace(self, **fields)
 
 
+def to_rows(particles: Particles) -> Particles:
+    """The component-major ("rows") layout the step computes in: the particle axis moved last, so x and
+    v are (d, n), C, F and B (d, d, n), mass, volume and J stay (n,). Every per-particle quantity is
+    then a contiguous (n,) row (structure of arrays), which XLA:CPU fuses into vectorised loops;
+    the public layout, particle axis first, is for users, files and diagnostics."""
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), particles)
+
+
+def from_rows(rows: Particles) -> Particles:
+    """The public layout (particle axis first) of particles in the `to_rows` layout."""
+    return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), rows)
+
+
 def make_particles(x, v=None, mass=None, volume=None, C=None, F=None, J=None, dtype=None):
     """Build `Particles` from arrays, filling absent fields (v = 0, C = 0, F = I, J = 1).
 

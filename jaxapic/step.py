@@ -20,6 +20,7 @@ by default).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import diffrax
@@ -30,15 +31,14 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import mac as staggered
-from .diagnostics import grid_kinetic_energy
-from .grid import Grid, GridState
-from .kernels import inertia_diagonal, inside_bounds, stencil
-from .particles import Particles
+from .grid import Grid, GridRows
+from .kernels import inertia_diagonal, inside_bounds, stencil_rows
+from .particles import Particles, from_rows, to_rows
 from .physics import fluid
 from .physics.boundary import Boundary
 from .physics.forces import grid_force, mls_stress_momentum
 from .physics.materials import MATERIALS, Material, MaterialParams
-from .rotation import determinant
+from .rotation import determinant, matmul, trace
 from .schemes.base import (
     SchemeParams,
     TransferScheme,
@@ -135,19 +135,33 @@ def initial_state(particles: Particles, scheme: TransferScheme, grid: Grid,
             fluid.open_faces(fluid.solid_cells(mac, thickness)))
         return State(particles, count, zero, count, grid_ke, fluid.PressureStats.zero(particles.x.dtype))
     particles = scheme.with_moment(particles, inertia_diagonal(particles.x, grid, scheme.kernel)[:, None, :])
-    return State(particles, count, zero, count, grid_kinetic_energy(scheme.p2g(particles, grid)))
+    return State(particles, count, zero, count, scheme.p2g_rows(to_rows(particles), grid).kinetic_energy())
 
 
 def particle_stress(material: Material | None, particles: Particles, params: MaterialParams):
-    """Kirchhoff stress of every particle, (n, d, d), or None without a material."""
+    """Kirchhoff stress of every particle, (d, d, n), of particles in the `to_rows` layout, or None
+    without a material."""
     if material is None:
         return None
-    return jax.vmap(material.kirchhoff_stress, in_axes=(0, 0, None))(particles.F, particles.J, params)
+    return jax.vmap(material.kirchhoff_stress, in_axes=(-1, 0, None), out_axes=-1)(
+        particles.F, particles.J, params)
 
 
-def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid):
-    """A pure ``step(state, params, dt) -> state`` for this static configuration."""
+def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
+              particle_axis: str | None = None):
+    """A pure ``step(state, params, dt) -> state`` for this static configuration.
+
+    The state keeps the public layout; the step computes in the component-major one
+    (``particles.to_rows``, ``grid.GridRows``): one transpose of each particle field in and out,
+    and in between only elementwise arithmetic on contiguous rows, flat scatters and gathers.
+
+    `particle_axis` names the mesh axis the particles are split over when the step runs inside
+    ``shard_map`` (`shard_particles`): the grid fields are summed over it, so every device holds
+    the whole grid, and the clamp count too (collocated grid only)."""
     if physics.model == "incompressible":
+        if particle_axis is not None:
+            raise ValueError("particle sharding runs the collocated grid only, not physics.model = "
+                             '"incompressible"')
         return make_incompressible_step(scheme, physics, boundary, grid)
     material = physics.constitutive
     tracks_J = material is not None and material.tracks == "J"  # fluid_wc; else J = det F
@@ -157,41 +171,65 @@ def make_step(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid
     lo, hi = lo + margin, hi - margin
 
     def step(state: State, params: Params, dt) -> State:
-        p = state.particles
+        p = to_rows(state.particles)
         dt = jnp.asarray(dt, p.x.dtype)
-        st = stencil(p.x, grid, scheme.kernel)
+        st = stencil_rows(p.x, grid, scheme.kernel)
         with jax.named_scope("p2g"):
             tau = particle_stress(material, p, params.material)
             stress = None
             if mls and tau is not None:
                 stress = mls_stress_momentum(tau, p.volume, dt, scheme.kernel, grid)
-            before = scheme.p2g(p, grid, params.scheme, st=st, extra_affine_momentum=stress)
+            before = scheme.p2g_rows(p, grid, params.scheme, st=st, extra_affine_momentum=stress,
+                                     particle_axis=particle_axis)
         with jax.named_scope("grid_update"):
-            acceleration = jnp.broadcast_to(jnp.asarray(params.gravity, p.x.dtype), before.velocity.shape)
+            gravity = jnp.asarray(params.gravity, p.x.dtype)
+            acceleration = [jnp.broadcast_to(g, grid.shape) for g in gravity]
             if tau is not None and not mls:
-                acceleration = acceleration + safe_divide(grid_force(st, tau, p.volume, grid),
-                                                          before.mass[..., None])
-            velocity = jnp.where(before.mass[..., None] > 0, before.velocity + dt * acceleration, 0.0)
-            after = GridState(before.mass, boundary.apply(velocity, grid))
+                force = grid_force(st, tau, p.volume, grid)
+                if particle_axis is not None:
+                    force = jax.lax.psum(force, particle_axis)
+                acceleration = [a + safe_divide(f, before.mass)
+                                for a, f in zip(acceleration, force, strict=True)]
+            velocity = jnp.stack([jnp.where(before.mass > 0, u + dt * a, 0.0)
+                                  for u, a in zip(before.velocity, acceleration, strict=True)])
+            after = GridRows(before.mass, boundary.apply(velocity, grid))
         with jax.named_scope("g2p"):
-            moved = scheme.g2p(p, before, after, grid, params.scheme, st=st)
-            v = moved.v
+            moved = scheme.g2p_rows(p, before, after, grid, params.scheme, st=st)
             grad_v = moved.C if mls else gradient_of_interpolant(st, gather_from_nodes(after.velocity, st))
-            eye = jnp.eye(grid.ndim, dtype=p.x.dtype)
-            F = (eye + dt * grad_v) @ p.F
-            if tracks_J:
-                J = p.J * (1 + dt * jnp.trace(grad_v, axis1=-2, axis2=-1))
-            else:
-                J = determinant(F)
+            F = p.F + dt * matmul(grad_v, p.F)  # (I + dt grad v) F
+            J = p.J * (1 + dt * trace(grad_v)) if tracks_J else determinant(F)
         with jax.named_scope("advect"):
-            x = p.x + dt * v
-            clamped = jnp.clip(x, jnp.asarray(lo, x.dtype), jnp.asarray(hi, x.dtype))
-            out = jnp.sum(jnp.any(clamped != x, axis=-1)).astype(jnp.int32)
-        particles = moved.replace(x=clamped, F=F, J=J)
-        return State(particles, state.step + 1, state.time + dt, out, grid_kinetic_energy(after))
+            x = p.x + dt * moved.v
+            clamped = jnp.stack([jnp.clip(xa, float(lo[a]), float(hi[a])) for a, xa in enumerate(x)])
+            moved_back = functools.reduce(jnp.logical_or, [c != xa for c, xa in zip(clamped, x, strict=True)])
+            out = jnp.sum(moved_back).astype(jnp.int32)
+            if particle_axis is not None:
+                out = jax.lax.psum(out, particle_axis)
+        particles = from_rows(moved.replace(x=clamped, F=F, J=J))
+        return State(particles, state.step + 1, state.time + dt, out, after.kinetic_energy())
 
     return step
 
+
+
+PARTICLE_AXIS = "particles"
+
+
+def shard_particles(step_of_axis, devices, state: State):
+    """A step over particles split evenly over `devices` (``jax.shard_map``): each device runs
+    ``step_of_axis(PARTICLE_AXIS)`` (a `make_step` with that `particle_axis`) on its share,
+    scattering into its own copy of the grid, and the copies are summed (``psum``): the
+    per-thread grids of a CPU peer, or several GPUs. `state` gives the pytree structure (B
+    present or not); the particle count must be a multiple of the device count."""
+    n, count = state.particles.num, len(devices)
+    if n % count:
+        raise ValueError(f"{n} particles cannot be split evenly over {count} devices; choose a "
+                         "device count that divides the particle count")
+    mesh = jax.sharding.Mesh(np.asarray(devices), (PARTICLE_AXIS,))
+    split, whole = jax.sharding.PartitionSpec(PARTICLE_AXIS), jax.sharding.PartitionSpec()
+    specs = State(jax.tree.map(lambda _: split, state.particles), whole, whole, whole, whole, None)
+    return jax.shard_map(step_of_axis(PARTICLE_AXIS), mesh=mesh, in_specs=(specs, whole, whole),
+                         out_specs=specs)
 
 
 def wall_thickness(boundary: Boundary) -> int:
@@ -243,10 +281,11 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
 
     def step(state: State, params: Params, dt) -> State:
         p = state.particles
+        rows = to_rows(p)
         dt = jnp.asarray(dt, p.x.dtype)
-        stencils = mac.stencils(p.x, kernel)
+        stencils = mac.stencils_rows(rows.x, kernel)
         with jax.named_scope("p2g"):
-            before = staggered.p2g(scheme, p, mac, stencils)
+            before = staggered.p2g_rows(scheme, rows, mac, stencils)
         with jax.named_scope("grid_update"):
             velocity = accelerate_faces(before, faces, params.gravity, dt)
             labels = fluid.label_cells(p.x, mac, solid)
@@ -258,7 +297,7 @@ def make_incompressible_step(scheme: TransferScheme, physics: Physics, boundary:
             velocity = fluid.extend_into_walls(velocity, thickness, no_slip)
         after = staggered.FaceState(before.mass, velocity)
         with jax.named_scope("g2p"):
-            moved = staggered.g2p(scheme, p, before, after, mac, params.scheme, stencils)
+            moved = from_rows(staggered.g2p_rows(scheme, rows, before, after, mac, params.scheme, stencils))
         with jax.named_scope("advect"):
             term = diffrax.ODETerm(
                 lambda t, x, args: staggered.interpolate_velocity(velocity, keep_inside(x), mac, kernel))

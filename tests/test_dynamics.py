@@ -38,9 +38,9 @@ def test_walls_follow_the_mpm88_convention():
     """A wall of thickness b acts on node indices < b and > n - b along each axis."""
     grid = Grid((8, 8), 0.125)
     v = jnp.stack([jnp.full((8, 8), -1.0), jnp.full((8, 8), 1.0)], -1)  # left and up
-    sticky = Boundary("sticky", 2).apply(v, grid)
-    slip = Boundary("slip", 2).apply(v, grid)
-    separate = Boundary("separate", 2).apply(v, grid)
+    walls = {kind: jnp.moveaxis(Boundary(kind, 2).apply(jnp.moveaxis(v, -1, 0), grid), 0, -1)
+             for kind in ("sticky", "slip", "separate")}  # apply takes component-major velocities
+    sticky, slip, separate = walls["sticky"], walls["slip"], walls["separate"]
     assert np.all(sticky[:2] == 0) and np.all(sticky[7:] == 0) and np.all(sticky[:, 7] == 0)
     assert np.all(sticky[2:7, 2:7] == v[2:7, 2:7])
     assert np.all(slip[:2, :, 0] == 0) and np.all(slip[:2, 3, 1] == 1)  # tangential kept

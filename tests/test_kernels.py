@@ -17,6 +17,11 @@ from jaxapic.kernels import inertia_diagonal, inside_bounds, stencil_inside
 SEEDS = st.integers(0, 2**32 - 1)
 
 
+def pairs(stored):
+    """A per-(particle, node) quantity of a `Stencil`, stored (s, n) or (d, s, n), as (n, s[, d])."""
+    return np.asarray(stored).T
+
+
 @functools.cache
 def stencil_fn(kernel, grid):
     """Jitted `jaxapic.stencil` for (kernel, grid), plus the D_p diagonal of `inertia_diagonal`
@@ -37,7 +42,7 @@ def weight_jacobian_fn(kernel, grid):
     """Jitted d w_ip / d x_p by autodiff of one particle's weight vector, (n, s, d)."""
 
     def weights(xp):
-        return jaxapic.stencil(xp[None], grid, kernel).weight[0]
+        return jaxapic.stencil(xp[None], grid, kernel).weight[:, 0]
 
     return jax.jit(eqx.debug.assert_max_traces(jax.vmap(jax.jacobian(weights)), max_traces=1))
 
@@ -47,10 +52,10 @@ def test_partition_of_unity_and_first_moment(kernel, grid, cloud, seed):
     """sum_i w_ip = 1 and sum_i w_ip (x_i - x_p) = 0 for every particle."""
     x = cloud(seed, grid, kernel, "grid").x
     s, _, _ = stencil_fn(kernel, grid)(x)
-    np.testing.assert_allclose(jnp.sum(s.weight, axis=1), 1.0, rtol=0, atol=1e-14)
-    first_moment = jnp.einsum("ps,psa->pa", s.weight, s.dpos)
+    np.testing.assert_allclose(jnp.sum(pairs(s.weight), axis=1), 1.0, rtol=0, atol=1e-14)
+    first_moment = jnp.einsum("ps,psa->pa", pairs(s.weight), pairs(s.dpos))
     np.testing.assert_allclose(first_moment, 0.0, rtol=0, atol=1e-14 * grid.dx)
-    assert np.all(np.asarray(s.weight) >= 0)
+    assert np.all(np.asarray(pairs(s.weight)) >= 0)
 
 
 @given(seed=SEEDS)
@@ -60,7 +65,7 @@ def test_node_positions_and_offsets_agree(kernel, grid, cloud, seed):
     x = cloud(seed, grid, kernel, "beyond").x
     s, _, _ = stencil_fn(kernel, grid)(x)
     node_x = np.asarray(grid.origin) + np.asarray(s.node) * grid.dx
-    np.testing.assert_allclose(node_x - np.asarray(x)[:, None, :], s.dpos, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(node_x - np.asarray(x)[:, None, :], pairs(s.dpos), rtol=0, atol=1e-14)
     X = (np.asarray(x) - np.asarray(grid.origin)) / grid.dx
     first = np.floor(X - kernel.shift).astype(int)
     np.testing.assert_array_equal(s.node, first[:, None, :] + kernel.offsets(grid.ndim)[None])
@@ -72,8 +77,8 @@ def test_weight_gradients_match_autodiff(kernel, grid, cloud, seed):
     x = cloud(seed, grid, kernel, "grid").x
     s, _, _ = stencil_fn(kernel, grid)(x)
     jac = weight_jacobian_fn(kernel, grid)(x)
-    np.testing.assert_allclose(s.grad, jac, rtol=0, atol=1e-12 / grid.dx)
-    np.testing.assert_allclose(jnp.sum(s.grad, axis=1), 0.0, rtol=0, atol=1e-12 / grid.dx)
+    np.testing.assert_allclose(pairs(s.grad), jac, rtol=0, atol=1e-12 / grid.dx)
+    np.testing.assert_allclose(jnp.sum(pairs(s.grad), axis=1), 0.0, rtol=0, atol=1e-12 / grid.dx)
 
 
 @given(seed=SEEDS)
@@ -82,10 +87,10 @@ def test_inertia_tensor(kernel, grid, cloud, seed):
     `inertia_diagonal` the diagnostics use); dx^2/4 I for quadratic, dx^2/3 I for cubic."""
     x = cloud(seed, grid, kernel, "grid").x
     s, inertia, _ = stencil_fn(kernel, grid)(x)
-    D = jnp.einsum("ps,psa,psb->pab", s.weight, s.dpos, s.dpos)
+    D = jnp.einsum("ps,psa,psb->pab", pairs(s.weight), pairs(s.dpos), pairs(s.dpos))
     atol = 1e-14 * grid.dx**2
-    np.testing.assert_allclose(D, jax.vmap(jnp.diag)(s.inertia), rtol=0, atol=atol)
-    np.testing.assert_allclose(inertia, s.inertia, rtol=0, atol=atol)
+    np.testing.assert_allclose(D, jax.vmap(jnp.diag)(pairs(s.inertia)), rtol=0, atol=atol)
+    np.testing.assert_allclose(inertia, pairs(s.inertia), rtol=0, atol=atol)
     expected = {"quadratic": 1 / 4, "cubic": 1 / 3}.get(kernel.name)
     if expected is not None:
         np.testing.assert_allclose(D, np.broadcast_to(expected * grid.dx**2 * np.eye(grid.ndim),
@@ -93,7 +98,7 @@ def test_inertia_tensor(kernel, grid, cloud, seed):
     else:  # linear: f (1 - f) dx^2 per axis, f the fractional position in the cell
         X = (np.asarray(x) - np.asarray(grid.origin)) / grid.dx
         f = X - np.floor(X)
-        np.testing.assert_allclose(s.inertia, f * (1 - f) * grid.dx**2, rtol=0, atol=atol)
+        np.testing.assert_allclose(pairs(s.inertia), f * (1 - f) * grid.dx**2, rtol=0, atol=atol)
 
 
 @given(seed=SEEDS)
@@ -103,12 +108,12 @@ def test_linear_gradient_form_equals_affine_moment(grid, cloud, seed):
     kernel = jaxapic.LINEAR
     x = cloud(seed, grid, kernel, "grid").x
     s, _, _ = stencil_fn(kernel, grid)(x)
-    invertible = np.all(np.asarray(s.inertia) > 1e-6 * grid.dx**2, axis=-1)  # off grid lines
+    invertible = np.all(np.asarray(pairs(s.inertia)) > 1e-6 * grid.dx**2, axis=-1)  # off grid lines
     assert invertible.sum() > len(invertible) // 2
-    v_nodes = np.random.default_rng(seed).normal(size=s.grad.shape)
-    C_grad = jnp.einsum("psa,psb->pab", v_nodes, s.grad)
-    B = jnp.einsum("ps,psa,psb->pab", s.weight, v_nodes, s.dpos)
-    np.testing.assert_allclose(C_grad[invertible], (B / s.inertia[:, None, :])[invertible],
+    v_nodes = np.random.default_rng(seed).normal(size=pairs(s.grad).shape)
+    C_grad = jnp.einsum("psa,psb->pab", v_nodes, pairs(s.grad))
+    B = jnp.einsum("ps,psa,psb->pab", pairs(s.weight), v_nodes, pairs(s.dpos))
+    np.testing.assert_allclose(C_grad[invertible], (B / pairs(s.inertia)[:, None, :])[invertible],
                                rtol=1e-9, atol=1e-9 / grid.dx)
 
 
@@ -122,7 +127,7 @@ def test_flat_index_of_outside_nodes_is_num_nodes(kernel, grid, cloud, seed):
     assert inside.any() and not inside.all()
     expected = np.full(inside.shape, grid.num_nodes)
     expected[inside] = np.ravel_multi_index(tuple(node[inside].T), grid.shape)
-    np.testing.assert_array_equal(s.flat, expected)
+    np.testing.assert_array_equal(pairs(s.flat), expected)
 
 
 @given(seed=SEEDS)
@@ -135,7 +140,7 @@ def test_stencil_inside_agrees_with_inside_bounds(kernel, grid, cloud, seed):
     in_box = np.all((np.asarray(x) >= lo) & (np.asarray(x) < hi), axis=-1)
     assert in_box.any() and not in_box.all()
     np.testing.assert_array_equal(inside, in_box)
-    np.testing.assert_array_equal(inside, np.all(np.asarray(s.flat) < grid.num_nodes, axis=-1))
+    np.testing.assert_array_equal(inside, np.all(np.asarray(pairs(s.flat)) < grid.num_nodes, axis=-1))
 
 
 @pytest.mark.parametrize(

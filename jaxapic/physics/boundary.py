@@ -34,22 +34,27 @@ class Boundary:
         if not (isinstance(self.thickness, int) and self.thickness >= 0):
             raise ValueError(f"boundary.thickness = {self.thickness!r}: expected an integer >= 0")
 
-    def wall_masks(self, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-        """(low, high) bool arrays (*shape, d): node inside the lower / upper wall of each axis."""
+    def wall_masks(self, grid: Grid) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """(low, high): per axis a, bool arrays of the grid's shape, node inside the lower / upper
+        wall of axis a."""
         b = self.thickness
-        index = np.stack(np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1)
-        n = np.asarray(grid.shape)
-        return index < b, index > n - b
+        low, high = [], []
+        for a, n in enumerate(grid.shape):
+            index = np.arange(n).reshape([-1 if c == a else 1 for c in range(grid.ndim)])
+            low.append(np.broadcast_to(index < b, grid.shape))
+            high.append(np.broadcast_to(index > n - b, grid.shape))
+        return low, high
 
-    def apply(self, velocity: Float[Array, "*shape d"], grid: Grid) -> Float[Array, "*shape d"]:
-        """Grid velocity after the wall condition."""
+    def apply(self, velocity: Float[Array, " d *shape"], grid: Grid) -> Float[Array, " d *shape"]:
+        """Grid velocity (component-major, ``grid.GridRows``) after the wall condition."""
         if self.kind == "none" or self.thickness == 0:
             return velocity
         low, high = self.wall_masks(grid)
-        wall = low | high
         if self.kind == "sticky":
-            return jnp.where(wall.any(axis=-1, keepdims=True), 0.0, velocity)
-        if self.kind == "slip":
+            wall = np.logical_or.reduce([lo | hi for lo, hi in zip(low, high, strict=True)])
             return jnp.where(wall, 0.0, velocity)
-        into_wall = (low & (velocity < 0)) | (high & (velocity > 0))
-        return jnp.where(into_wall, 0.0, velocity)
+        if self.kind == "slip":
+            return jnp.stack([jnp.where(lo | hi, 0.0, u)
+                              for u, lo, hi in zip(velocity, low, high, strict=True)])
+        return jnp.stack([jnp.where((lo & (u < 0)) | (hi & (u > 0)), 0.0, u)
+                          for u, lo, hi in zip(velocity, low, high, strict=True)])

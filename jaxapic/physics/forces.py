@@ -11,22 +11,21 @@ MLS-MPM (Hu et al. 2018, Eq. 16-17): the force enters P2G through the affine mom
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..grid import Grid
 from ..kernels import Kernel, Stencil
-from ..schemes.base import scatter_vectors_to_nodes
+from ..schemes.base import apply_matrix, scatter_vectors_to_nodes
 
 
-def grid_force(st: Stencil, tau: Float[Array, "n d d"], volume: Float[Array, " n"], grid: Grid):
-    """Classical MPM nodal force f_i, (*shape, d)."""
-    pair_force = -volume[:, None, None] * jnp.einsum("pab,psb->psa", tau, st.grad)
-    return scatter_vectors_to_nodes(st, pair_force, grid)
+def grid_force(st: Stencil, tau: Float[Array, "d d n"], volume: Float[Array, " n"], grid: Grid):
+    """Classical MPM nodal force f_i, component-major (d, *shape), from the Kirchhoff stresses
+    tau (d, d, n) (component-major, ``particles.to_rows``)."""
+    return scatter_vectors_to_nodes(st, apply_matrix(-volume * tau, st.grad), grid)
 
 
-def mls_stress_momentum(tau: Float[Array, "n d d"], volume: Float[Array, " n"], dt, kernel: Kernel,
-                        grid: Grid) -> Float[Array, "n d d"]:
-    """The stress part of MLS-MPM's affine momentum, -dt V_p D_p^-1 tau_p, (n, d, d)."""
+def mls_stress_momentum(tau: Float[Array, "d d n"], volume: Float[Array, " n"], dt, kernel: Kernel,
+                        grid: Grid) -> Float[Array, "d d n"]:
+    """The stress part of MLS-MPM's affine momentum, -dt V_p D_p^-1 tau_p, (d, d, n)."""
     inverse_inertia = kernel.inverse_inertia / grid.dx**2
-    return -dt * inverse_inertia * volume[:, None, None] * tau
+    return -dt * inverse_inertia * volume * tau

@@ -32,4 +32,4 @@ class RPIC(TransferScheme):
         # K_p is diagonal (tensor-product kernels); it vanishes only where L_p does (the linear
         # kernel on grid lines), and there omega_p = 0.
         omega = safe_divide(axial(sample.affine_moment()), rotational_inertia(sample.inertia()))
-        return sample.velocity(), skew(omega, particles.ndim)
+        return sample.velocity(), skew(omega, sample.ndim)
