@@ -1,0 +1,71 @@
+"""Particle sharding of a single run (``step.shard_particles``): with two host devices each device
+scatters its half of the particles into its own grid copy and the copies are summed; the
+trajectory equals the one-device step to round-off (float64). Checked in a subprocess, since the
+host device count is fixed when JAX starts."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+# Three cases, each exercising one psum of the sharded step: MLS-MPM on the mpm88 fluid (the P2G
+# sums), APIC + linear with a fixed-corotated solid (the classical grid force and the carried B),
+# and mpm88 without walls, falling out of the grid (the clamp count).
+CHILD = r"""
+import json, jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxapic.config import load_config
+from jaxapic.experiment import build
+from jaxapic.step import make_step, shard_particles
+CASES = {
+    "mls_mpm fluid": ("mpm88", ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.count=256",
+                                 "scene.particle_volume=0.0009765625", "time.dt=0.0016"]),
+    "apic linear elastic": ("colliding_disks", ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.ppc=2",
+                                                 "scheme.kernel=linear", "time.dt=0.0005"]),
+    "mpm88 falling out": ("mpm88", ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.count=256",
+                                     "scene.particle_volume=0.0009765625", "time.dt=0.0016",
+                                     "boundary.kind=none", "physics.gravity=[0.0,-300.0]"]),
+}
+out = {"devices": jax.device_count()}
+for name, (config, over) in CASES.items():
+    exp = build(load_config(f"configs/{config}.toml", over))
+    state = exp.initial_state()
+    if state.particles.num % 2:
+        raise SystemExit(f"{name}: odd particle count {state.particles.num}")
+    make = lambda axis=None: make_step(exp.scheme, exp.physics, exp.boundary, exp.grid, axis)
+    steps = {"one": make(), "two": shard_particles(make, jax.devices()[:2], state)}
+    runs = {}
+    for key, step in steps.items():
+        def body(s, _):
+            s = step(s, exp.params, exp.dt)
+            return s, (s.grid_kinetic_energy, s.out_of_domain)
+        runs[key] = jax.jit(lambda s: jax.lax.scan(body, s, None, length=40))(state)
+    (a, (ke_a, out_a)), (b, (ke_b, out_b)) = runs["one"], runs["two"]
+    out[name] = {"x": float(jnp.max(jnp.abs(a.particles.x - b.particles.x))),
+                 "v": float(jnp.max(jnp.abs(a.particles.v - b.particles.v))),
+                 "speed": float(jnp.max(jnp.abs(a.particles.v))),
+                 "ke": float(jnp.max(jnp.abs(ke_a - ke_b) / jnp.max(ke_a))),
+                 "clamped_one": int(out_a.sum()), "clamped_two": int(out_b.sum())}
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def sharded():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    done = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True,
+                          timeout=600, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("case", ["mls_mpm fluid", "apic linear elastic", "mpm88 falling out"])
+def test_sharded_step_equals_the_one_device_step(sharded, case):
+    assert sharded["devices"] == 2
+    r = sharded[case]
+    assert r["x"] < 1e-13 and r["v"] < 1e-12 * max(1.0, r["speed"]) and r["ke"] < 1e-12, r
+    assert r["clamped_one"] == r["clamped_two"], r
+    if case == "mpm88 falling out":
+        assert r["clamped_one"] > 0, r  # the clamp count is exercised
