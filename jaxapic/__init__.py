@@ -4,9 +4,11 @@ Everything is a pure function over immutable pytrees; see README.md for a tour.
 """
 # ruff: noqa: E402  (the XLA:GPU workaround must set XLA_FLAGS before any module below starts JAX)
 
+from .xla_setup import apply_cpu_reduction_fix as _apply_cpu_reduction_fix
 from .xla_setup import apply_gpu_atomics_fix as _apply_gpu_atomics_fix
 
 _apply_gpu_atomics_fix()  # docs/gpu.md: float32 scatter-adds on jaxlib 0.10.2-0.11.0 GPUs
+_apply_cpu_reduction_fix()  # jaxapic/xla_setup.py: XLA:CPU's YNNPACK reductions, 2x slower gradients
 
 from .diagnostics import grid_diagnostics as grid_diagnostics
 from .diagnostics import particle_diagnostics as particle_diagnostics

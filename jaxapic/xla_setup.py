@@ -1,4 +1,5 @@
-"""XLA_FLAGS before JAX starts: the workaround for the XLA:GPU float32 scatter-add regression.
+"""XLA_FLAGS before JAX starts: the workaround for the XLA:GPU float32 scatter-add regression, and
+XLA:CPU's reductions kept off YNNPACK (`decide_cpu_flags`, at the end).
 
 From jaxlib 0.10.2 through 0.11.0, XLA:GPU lowers a float32 scatter-add (``x.at[i].add(y)``,
 every P2G of jaxapic) to a compare-and-swap retry loop instead of the native ``atom.add.f32``,
@@ -192,6 +193,50 @@ def apply_gpu_atomics_fix(environ: MutableMapping[str, str] = os.environ) -> Xla
     """Gather the facts, decide (`decide_xla_flags`) and set ``environ["XLA_FLAGS"]`` if needed."""
     decision = decide_xla_flags(installed_version("jaxlib") or "", cuda_plugin_installed(),
                                 environ.get("XLA_FLAGS"), environ.get(OPT_OUT_VARIABLE), started_backends())
+    if decision.xla_flags is not None:
+        environ["XLA_FLAGS"] = decision.xla_flags
+    return decision
+
+
+# --- XLA:CPU: reductions left to XLA's own emitter ------------------------------------------------
+# jaxlib 0.10 hands reductions on the CPU to YNNPACK ("ynn_fusion"), which runs the short
+# reductions of jaxapic's loops several times slower than XLA's own loops: the float64 sums of the
+# diagnostics, and in reverse mode the transposes of every broadcast over the stencil or component
+# axis. Measured (benchmarks/gradient_cost.py, configs/mpm88.toml, 500 steps, float64): gradient
+# 11.6 s with YNNPACK reductions, 5.9 s without; the forward run 1.47 s and 1.24 s.
+YNN_REDUCE_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-LIBRARY_FUSION_TYPE_REDUCE"
+CPU_OPT_OUT_VARIABLE = "JAXAPIC_KEEP_YNN_REDUCTIONS"
+_YNN_FUSION_TYPE = re.compile(r"(?<!\S)--?xla_cpu_experimental_ynn_fusion_type=")
+
+
+def decide_cpu_flags(xla_flags: str | None, opt_out: str | None,
+                     started_platforms: Collection[str]) -> XlaFlagsDecision:
+    """Whether to add `YNN_REDUCE_FLAG` to XLA_FLAGS, from the facts alone: not when opted out
+    (``JAXAPIC_KEEP_YNN_REDUCTIONS=1``), when XLA_FLAGS already chooses the YNN fusion types, or
+    once a backend has started (XLA read XLA_FLAGS then; only speed is at stake, so no error).
+
+    Raises:
+        ConfigError: `opt_out` is not one of `OPT_OUT_VALUES`.
+    """
+    flags = xla_flags or ""
+    key = (opt_out or "").strip().lower()
+    if key not in OPT_OUT_VALUES:
+        allowed = ", ".join(repr(v) for v in OPT_OUT_VALUES)
+        raise ConfigError(f"{CPU_OPT_OUT_VARIABLE}={opt_out!r}: expected one of {allowed} "
+                          "(case-insensitive); 1 keeps XLA:CPU's YNNPACK reductions")
+    if OPT_OUT_VALUES[key]:
+        return XlaFlagsDecision(None, f"{CPU_OPT_OUT_VARIABLE}={opt_out} (opted out)")
+    if _YNN_FUSION_TYPE.search(flags):
+        return XlaFlagsDecision(None, "XLA_FLAGS already sets --xla_cpu_experimental_ynn_fusion_type")
+    if started_platforms:
+        return XlaFlagsDecision(None, f"JAX already started ({', '.join(sorted(started_platforms))})")
+    return XlaFlagsDecision(f"{flags} {YNN_REDUCE_FLAG}".strip(), "YNNPACK reductions turned off")
+
+
+def apply_cpu_reduction_fix(environ: MutableMapping[str, str] = os.environ) -> XlaFlagsDecision:
+    """Gather the facts, decide (`decide_cpu_flags`) and set ``environ["XLA_FLAGS"]`` if needed."""
+    decision = decide_cpu_flags(environ.get("XLA_FLAGS"), environ.get(CPU_OPT_OUT_VARIABLE),
+                                started_backends())
     if decision.xla_flags is not None:
         environ["XLA_FLAGS"] = decision.xla_flags
     return decision

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 from benchmarks.gpu import fit_steps, main
-from jaxapic.xla_setup import FTZ_ATOMICS_OPTION, OPT_OUT_VARIABLE
+from jaxapic.xla_setup import FTZ_ATOMICS_OPTION, OPT_OUT_VARIABLE, YNN_REDUCE_FLAG
 
 FIX = f"--xla_backend_extra_options={FTZ_ATOMICS_OPTION}"
 
@@ -32,7 +32,9 @@ def test_gpu_benchmark_smoke_writes_the_table(tmp_path, monkeypatch):
     text = out.read_text()
     assert text == "\n".join(lines) + "\n"
     assert f"With the flag: XLA_FLAGS='--xla_cpu_enable_fast_math=false {FIX}'" in text
-    assert f"Without: {OPT_OUT_VARIABLE}=1, XLA_FLAGS='--xla_cpu_enable_fast_math=false', in a" in text
+    # the child's own `import jaxapic` adds the CPU reduction flag (xla_setup.decide_cpu_flags)
+    assert (f"Without: {OPT_OUT_VARIABLE}=1, XLA_FLAGS='--xla_cpu_enable_fast_math=false {YNN_REDUCE_FLAG}', "
+            "in a") in text
     assert "stopped" not in text
     rows = [line.split(" | ") for line in lines if line.startswith(("| mpm88 |", "| elastic block 3D |"))]
     assert [(r[0], r[1]) for r in rows] == [("| mpm88", "float32")]  # --smoke: one of each

@@ -22,6 +22,7 @@ from jaxapic.xla_setup import (
 )
 
 FIX = f"--xla_backend_extra_options={FTZ_ATOMICS_OPTION}"
+YNN = xla_setup.YNN_REDUCE_FLAG
 
 
 def decide(version="0.10.2", plugin=True, flags=None, opt_out=None, started=()):
@@ -137,20 +138,38 @@ def test_started_backends_sees_the_running_cpu_backend():
 def test_import_sets_the_flag_before_jax_starts(tmp_path):
     """In a fresh process with a fake jax-cuda12-plugin (metadata only, nothing to import) on the
     path: ``import jaxapic`` sets XLA_FLAGS on an affected jaxlib before any of its modules starts
-    a backend (else it would see one started), and the CPU compiler accepts the flag (a float32
-    scatter-add with a repeated index still adds up)."""
+    a backend (else it would see one started), then the CPU reduction flag, and the CPU compiler
+    accepts both (a float32 scatter-add with a repeated index still adds up)."""
     dist_info = tmp_path / "jax_cuda12_plugin-0.10.2.dist-info"
     dist_info.mkdir()
     (dist_info / "METADATA").write_text("Metadata-Version: 2.1\nName: jax-cuda12-plugin\nVersion: 0.10.2\n")
     code = ("import json, os, jaxapic, jax.numpy as jnp; "
             "y = jnp.zeros(3, jnp.float32).at[jnp.array([1, 1, 2])].add(0.5); "
             "print(json.dumps({'flags': os.environ.get('XLA_FLAGS'), 'y': y.tolist()}))")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", OPT_OUT_VARIABLE)}
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", OPT_OUT_VARIABLE, xla_setup.CPU_OPT_OUT_VARIABLE)}
     env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), os.getcwd()])
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     affected = xla_setup.is_affected(importlib.metadata.version("jaxlib"))
-    assert result["flags"] == (FIX if affected else None)
+    assert result["flags"] == " ".join([FIX] * affected + [xla_setup.YNN_REDUCE_FLAG])
     assert result["y"] == [0.0, 1.0, 0.5]
+
+
+@pytest.mark.parametrize("flags, opt_out, started, expected", [
+    (None, None, (), YNN),
+    ("--xla_dump_to=/tmp/d", None, (), f"--xla_dump_to=/tmp/d {YNN}"),
+    ("--xla_cpu_experimental_ynn_fusion_type=", None, (), None),  # the user chose: leave it
+    (None, "1", (), None),
+    (None, "no", (), YNN),
+    (None, None, ("cpu",), None),  # too late, and only speed is at stake: no error
+])
+def test_cpu_reduction_decision(flags, opt_out, started, expected):
+    assert xla_setup.decide_cpu_flags(flags, opt_out, started).xla_flags == expected
+
+
+def test_cpu_reduction_opt_out_must_be_a_known_value():
+    with pytest.raises(ConfigError, match="JAXAPIC_KEEP_YNN_REDUCTIONS='maybe'"):
+        xla_setup.decide_cpu_flags(None, "maybe", ())
