@@ -1,4 +1,5 @@
-"""The background grid: a static, hashable spec (`Grid`) and the traced node fields (`GridState`).
+"""The background grid: a static, hashable spec (`Grid`) and the traced node fields (`GridState`,
+and `GridRows`, the same fields component-major as the step computes them).
 
 Grid node (i, j[, k]) sits at ``origin + (i, j[, k]) * dx`` (a collocated grid, as in
 Jiang et al. 2015 and Hu et al. 2018). Changing a `Grid` recompiles; `GridState` is data.
