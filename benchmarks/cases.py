@@ -49,8 +49,10 @@ def elastic_block_3d(particles: int, cells: int, precision: str = "float32") -> 
 
 
 def loop(exp: Experiment, steps: int):
+    """`jaxapic run`'s loop: the step and the diagnostics every ``time.diagnostics_every`` steps."""
     return jax.jit(partial(solve, scheme=exp.scheme, physics=exp.physics, boundary=exp.boundary,
-                           grid=exp.grid, length=steps))
+                           grid=exp.grid, length=steps,
+                           diagnostics_every=exp.config.time.diagnostics_every))
 
 
 def time_case(config: str, overrides: list[str], steps: int, repeats: int) -> dict:

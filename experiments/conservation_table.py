@@ -76,9 +76,11 @@ def changes(d: dict, scales: dict, n: int) -> dict[str, float]:
 
 
 def run_one(scheme_name: str, kernel: str, overrides: list[str], trips: int = TRIPS):
-    """`trips` round trips of one scheme and kernel: (diagnostics, momentum scales, particle count)."""
+    """`trips` round trips of one scheme and kernel: (diagnostics of every trip, momentum scales,
+    particle count)."""
     exp = build(load_config(None, overrides + [f"scheme.name={scheme_name}", f"scheme.kernel={kernel}",
-                                               f"time.steps={trips}", f"time.save_every={trips}"]))
+                                               f"time.steps={trips}", f"time.save_every={trips}",
+                                               "time.diagnostics_every=1"]))
     return exp.run().diagnostics, momentum_scales(exp.particles), exp.particles.num
 
 

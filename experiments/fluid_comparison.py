@@ -175,7 +175,7 @@ def main(argv=None):
             d = run["diagnostics"]
             ke = kinetic_energy(d)
             record = {"scene": scene, "scheme": row["scheme.name"], "walls": walls,
-                      "steps": len(d["time"]) - 1,
+                      "steps": int(d["step"][-1]),
                       "max pressure iterations": int(d["pressure_iterations"].max()),
                       "max divergence x dt": float(d["divergence"].max()), "wall s": row["wall s (batch)"]}
             if scene == "dam_break":

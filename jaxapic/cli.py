@@ -78,11 +78,11 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
     t = exp.config.time
     log(f"jaxapic run: {exp.scheme.name} ({exp.scheme.kernel.name}), {exp.physics.model}, "
         f"{exp.grid.ndim}D grid {list(exp.grid.shape)}, {exp.particles.num} particles, "
-        f"{t.steps} steps of dt = {exp.dt:.4g}, {exp.config.precision}"
+        f"{t.steps} steps of dt = {exp.dt:.4g}, {exp.config.precision}, diagnostics every "
+        f"{t.diagnostics_every} steps"
         + (f"; resuming {path} at step {start}" if resume is not None else ""))
 
-    def write_segment(state, obs, first_step):
-        steps = first_step + np.arange(len(obs["mass"]))
+    def write_segment(state, obs, steps):
         frame = {k: v[None] for k, v in frame_arrays(state).items()}
         writer.append({"time": steps * exp.dt, "step": steps, **obs},
                       {"step": steps[-1:], "time": steps[-1:] * exp.dt, **frame})
@@ -91,7 +91,8 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
     begin = time.perf_counter()
     try:
         run_segments(exp.scheme, exp.physics, exp.boundary, exp.grid, state, exp.params, exp.dt, t.steps,
-                     t.save_every, start=start, progress=progress, on_segment=write_segment)
+                     t.save_every, start=start, progress=progress, on_segment=write_segment,
+                     diagnostics_every=t.diagnostics_every)
     except NonFiniteError:
         writer.close()
         path.unlink(missing_ok=True)
@@ -145,8 +146,9 @@ def summary(d: dict, elapsed: float) -> str:
              f"max CFL number (wave speed + max |v|) dt / dx {np.max(d['cfl']):.3g}"]
     clamped = np.asarray(d["out_of_domain"])
     if clamped.any():
+        first = int(d["step"][np.argmax(clamped > 0)])
         lines.append(f"  warning: particles left the grid and were clamped back {int(clamped.sum())} times "
-                     f"(first at step {int(np.argmax(clamped > 0))}); see /diagnostics/out_of_domain")
+                     f"(first recorded at step {first}); see /diagnostics/out_of_domain")
     return "\n".join(lines)
 
 

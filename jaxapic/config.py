@@ -26,6 +26,13 @@ from .step import ADVECTION, ELASTIC_MATERIALS, MODELS
 INCOMPRESSIBLE_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 INCOMPRESSIBLE_WALLS = ("slip", "sticky", "none")
 
+# The default time.diagnostics_every: the smallest k whose float64 diagnostics cost <= ~10% of the
+# step (benchmarks/diagnostics_cost.py, the mpm88 case at (8192, 128^2) and (32768, 256^2), float32
+# state; two runs on 2 shared CPU cores: k = 5 costs 9.6% / 4.6% and -5.6% / 3.6%, k = 2 7.0% /
+# 11.9% and 0.1% / 9.3%). A config without the key gets the largest divisor of time.save_every up
+# to this.
+DIAGNOSTICS_EVERY = 5
+
 TOP_LEVEL = {
     "precision": Option("float64", "str", "dtype of the particle and grid state",
                         choices=("float64", "float32")),
@@ -50,6 +57,12 @@ SECTIONS: dict[str, dict[str, Option]] = {
         "steps": Option(100, "int", "number of steps", minimum=0),
         "save_every": Option(10, "int", "particle frames every this many steps (and the last)",
                              minimum=1),
+        "diagnostics_every": Option(None, "int", "diagnostics (energies, momenta, cfl, ...) every this "
+                                    "many steps (and the last), exact there; a divisor of save_every; "
+                                    "out_of_domain sums and the pressure statistics keep the worst of the "
+                                    "steps between; default: the largest divisor of save_every up to "
+                                    f"{DIAGNOSTICS_EVERY} (the smallest k whose diagnostics cost <= ~10% of "
+                                    "the mpm88 step)", minimum=1),
         "cfl": Option(0.4, "float", 'CFL number of dt = "auto"', positive=True, maximum=1.0),
         "allow_unstable": Option(False, "bool", "run a dt above the CFL limit (CFL number 1) anyway"),
     },
@@ -145,6 +158,7 @@ def parse_config(raw: dict) -> Config:
             raise ConfigError(f'boundary.kind = "{walls}" with physics.model = "incompressible": allowed: '
                               '"slip" (free-slip walls, boundary.thickness solid cells), "sticky" '
                               '(no-slip walls) or "none" (the domain edge is a free-slip wall)')
+    values["time"]["diagnostics_every"] = diagnostics_every(values["time"])
     nu = values["physics"]["poisson_ratio"]
     if not -1 < nu < 0.5:
         raise ConfigError(f"physics.poisson_ratio = {nu!r}: expected a number in (-1, 0.5), open")
@@ -171,6 +185,21 @@ def parse_config(raw: dict) -> Config:
         boundary=BoundaryConfig(**values["boundary"]),
         scene=SceneConfig(kind, params),
     )
+
+
+def diagnostics_every(time: dict) -> int:
+    """time.diagnostics_every of a validated [time] table: as given (it must divide time.save_every, so
+    frames fall on records), or the largest divisor of save_every up to DIAGNOSTICS_EVERY."""
+    every, save_every = time["diagnostics_every"], time["save_every"]
+    if every is None:
+        return max(k for k in range(1, min(DIAGNOSTICS_EVERY, save_every) + 1) if save_every % k == 0)
+    if save_every % every:
+        divisors = [k for k in range(1, save_every + 1) if save_every % k == 0]
+        shown = ", ".join(map(str, divisors[:12])) + (", ..." if len(divisors) > 12 else "")
+        raise ConfigError(f"time.diagnostics_every = {every} with time.save_every = {save_every}: "
+                          f"time.save_every must be a multiple of time.diagnostics_every (frames fall on "
+                          f"diagnostics records); allowed: a divisor of {save_every} ({shown})")
+    return every
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

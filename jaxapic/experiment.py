@@ -53,8 +53,10 @@ class Experiment:
     def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps
         check_memory([self])
+        t = self.config.time
         return simulate(self.scheme, self.physics, self.boundary, self.grid, self.particles, self.params,
-                        self.dt, steps, self.config.time.save_every, progress=progress)
+                        self.dt, steps, t.save_every, progress=progress,
+                        diagnostics_every=t.diagnostics_every)
 
 
 def check_memory(exps: list[Experiment], frames_held: bool = True) -> None:

@@ -3,7 +3,8 @@
 Layouts are the public contract of DESIGN.md Sec. 4:
 
     initial state   /particles/{x (N,d), v (N,d), mass (N,), volume (N,)}, optional C, F (N,d,d)
-    run output      /diagnostics/<name> (T, ...) float64, T = steps + 1
+    run output      /diagnostics/<name> (T, ...) float64, one row per recorded step: /diagnostics/step
+                    (T,) int, 0, every time.diagnostics_every steps and the last (T = steps + 1 for 1)
                     /frames/{step (F,), time (F,), x (F,N,d), v (F,N,d), C (F,N,d,d), speed (F,N)}
                     /state/<leaf>: the final `State` (particles/{x, v, mass, volume, C, F, J},
                     step, time, out_of_domain, grid_kinetic_energy)
@@ -297,8 +298,9 @@ class RunWriter:
         step = int(f.attrs["checkpoint_step"])
         slot = f[f"checkpoint/{f.attrs['checkpoint']}"]
         arrays = read_group(slot)
+        recorded = int(np.sum(f["diagnostics/step"][()] <= step))
         for d in f["diagnostics"].values():
-            d.resize(step + 1, axis=0)
+            d.resize(recorded, axis=0)
         kept = int(np.sum(f["frames/step"][()] <= step))
         for d in f["frames"].values():
             d.resize(kept, axis=0)

@@ -26,8 +26,16 @@ def _label(run: dict, path: Path) -> str:
     return f"{name} ({path.stem})"
 
 
+def record_axis(diagnostics: dict) -> tuple[np.ndarray, str]:
+    """The x axis of a run's diagnostics: (time, "time") at their recorded steps, or (step, "step")
+    for a run whose time stands still (dt = 0 round trips)."""
+    t = np.asarray(diagnostics["time"])
+    return (t, "time") if np.any(t != t[0]) else (np.asarray(diagnostics["step"]), "step")
+
+
 def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
-    """Total energy and its parts, angular and linear momentum over time, one line per run."""
+    """Total energy and its parts, angular and linear momentum at the recorded steps, against time
+    (or step when dt = 0), one line per run."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -38,7 +46,7 @@ def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
     for index, path in enumerate(map(Path, paths)):
         run = read_run(path)
         d, label = run["diagnostics"], _label(run, path)
-        t = d["time"]
+        t, axis = record_axis(d)
         parts = {k: d[k] for k in ("kinetic_energy", "affine_kinetic_energy", "elastic_energy",
                                    "potential_energy") if k in d}
         total = sum(parts.values())
@@ -53,7 +61,7 @@ def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
               "angular momentum about the origin (3D: |L|)", "|linear momentum|")
     for ax, title in zip(axes.flat, titles, strict=True):
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel("time")
+        ax.set_xlabel(axis)
         ax.grid(alpha=0.3)
     ax_total.legend(fontsize=8)
     ax_parts.legend(fontsize=8)

@@ -105,10 +105,13 @@ class State(eqx.Module):
         particles: the material points.
         step: steps taken, () int.
         time: simulated time, ().
-        out_of_domain: particles clamped back into the grid during the last step, () int.
+        out_of_domain: particles clamped back into the grid during the last step, () int (in a
+            recorded state of ``time.diagnostics_every = k``: summed over the k steps since the
+            previous record, ``simulate.advance_interval``).
         grid_kinetic_energy: sum_i 1/2 m_i |v_i|^2 of the last step's updated grid, () (float64
             when x64 is enabled).
-        pressure: the last pressure solve's `fluid.PressureStats` (incompressible runs; else None).
+        pressure: the last pressure solve's `fluid.PressureStats` (incompressible runs; else None;
+            in a recorded state, the worst of the solves since the previous record).
     """
 
     particles: Particles

@@ -2,12 +2,12 @@
 
 Every combination is validated into an `Experiment` first (bad values fail before any compute).
 Runs whose static configuration and array shapes agree (same scheme, kernel, grid, model, walls,
-step count and particle count) form one batch: their initial states, traced parameters and dt
-are stacked and run as one ``jit(vmap(advance_core))``, called once per frame interval. So a
-sweep over dt, material constants, gravity, the FLIP ratio, scene velocities or the jitter seed is
-a single compiled batch, and a sweep over scheme names, kernels or grid shapes loops over
-compiled variants, each batched inside. With several devices the batch axis is sharded over all
-of them (``jax.sharding``), padded to a multiple of the device count.
+step count, frame and diagnostics intervals, particle count) form one batch: their initial states,
+traced parameters and dt are stacked and run as one ``jit(vmap(advance_core))``, called once per
+frame interval. So a sweep over dt, material constants, gravity, the FLIP ratio, scene velocities
+or the jitter seed is a single compiled batch, and a sweep over scheme names, kernels or grid
+shapes loops over compiled variants, each batched inside. With several devices the batch axis is
+sharded over all of them (``jax.sharding``), padded to a multiple of the device count.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from .diagnostics import momentum_scales, total_energy
 from .experiment import Experiment, build, check_memory
 from .io import save_figure, write_csv, write_run
 from .options import ConfigError
+from .plotting import record_axis
 from .simulate import BatchCollector, first_failure, run_segments
 
 
@@ -78,8 +79,9 @@ def plan(config_path, overrides: list[str], overs: list[str]):
 
 def _signature(exp: Experiment):
     leaves = jax.tree.leaves((exp.particles, exp.params))
-    return (exp.scheme, exp.physics, exp.boundary, exp.grid, exp.config.time.steps,
-            exp.config.time.save_every, tuple((a.shape, a.dtype) for a in map(jnp.asarray, leaves)))
+    t = exp.config.time
+    return (exp.scheme, exp.physics, exp.boundary, exp.grid, t.steps, t.save_every, t.diagnostics_every,
+            tuple((a.shape, a.dtype) for a in map(jnp.asarray, leaves)))
 
 
 def _stack(trees):
@@ -107,7 +109,8 @@ def run_batch(exps: list[Experiment], progress: bool = False):
         states, params, dts = jax.device_put((states, params, dts), sharding)
     collect = BatchCollector(n)
     last = run_segments(first.scheme, first.physics, first.boundary, first.grid, states, params, dts, steps,
-                        save_every, batched=True, check_finite=False, progress=progress, on_segment=collect)
+                        save_every, batched=True, check_finite=False, progress=progress, on_segment=collect,
+                        diagnostics_every=first.config.time.diagnostics_every)
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
     return [c.run(take(last, i), exps[i].dt, steps, save_every) for i, c in enumerate(collect.runs)]
 
@@ -128,7 +131,7 @@ def summarize(assignment: dict, exp: Experiment, run, seconds: float, batch: int
         "max momentum drift": np.max(np.linalg.norm(P - P[0], axis=-1)) / max(scales["P"], 1e-300),
         "max cfl": float(np.max(d["cfl"])),
         "out of domain": int(np.sum(d["out_of_domain"])),
-        "non-finite": "" if bad is None else f"step {bad[0]}: {bad[1]}",
+        "non-finite": "" if bad is None else f"step {d['step'][bad[0]]}: {bad[1]}",
         "wall s (batch)": seconds,
         "batch size": batch,
     }
@@ -189,6 +192,7 @@ def _plot_summary(rows, curves, path: Path):
     import matplotlib.pyplot as plt
 
     fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(13, 4.2))
+    axis = "time"
     swept = [k for k in rows[0] if "." in k]
     colours = plt.get_cmap("tab20" if len(rows) <= 20 else "viridis")(np.linspace(0, 1, len(rows)))
     for row, d, colour in zip(rows, curves, colours, strict=True):
@@ -196,13 +200,14 @@ def _plot_summary(rows, curves, path: Path):
             continue
         label = ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in swept)
         E = total_energy(d)
-        ax_E.plot(d["time"], E / E[0] if E[0] != 0 else E, label=label, color=colour)
+        t, axis = record_axis(d)
+        ax_E.plot(t, E / E[0] if E[0] != 0 else E, label=label, color=colour)
         L = d["angular_momentum"]
-        ax_L.plot(d["time"], L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=colour)
+        ax_L.plot(t, L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=colour)
     ax_E.set_title("total energy E / E(0)")
     ax_L.set_title("angular momentum about the origin (3D: |L|)")
     for ax in (ax_E, ax_L):
-        ax.set_xlabel("time")
+        ax.set_xlabel(axis)
         ax.grid(alpha=0.3)
     fig.legend(loc="center right", fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0, 0.74, 1))

@@ -56,10 +56,11 @@ def random_init(path, n=40, d=2, seed=1, with_C=True):
 
 
 def test_output_layout(tmp_path):
-    """DESIGN.md Sec. 4 key by key: every group, dataset, shape, dtype and root attribute."""
-    code, out = run_cli(tmp_path, *SMALL)
+    """DESIGN.md Sec. 4 key by key: every group, dataset, shape, dtype and root attribute; the
+    diagnostics recorded every 3 steps and at the last, their steps in /diagnostics/step."""
+    code, out = run_cli(tmp_path, *SMALL, *sets("time.diagnostics_every=3"))
     assert code == 0
-    T, F = 8, 4
+    T, F = 4, 4
     with h5py.File(out) as f:
         assert set(f) == {"diagnostics", "frames", "state"}
         assert set(f.attrs) == {"config", "jaxapic_version", "complete"}
@@ -89,10 +90,10 @@ def test_output_layout(tmp_path):
                      if isinstance(obj, h5py.Dataset) else None)
         assert found == want
         diag, frames = f["diagnostics"], f["frames"]
-        np.testing.assert_array_equal(diag["step"][()], np.arange(T))
+        np.testing.assert_array_equal(diag["step"][()], [0, 3, 6, 7])
         np.testing.assert_array_equal(frames["step"][()], [0, 3, 6, 7])
         dt = float(tomllib.loads(f.attrs["config"])["time"]["dt"])
-        np.testing.assert_array_equal(diag["time"][()], np.arange(T) * dt)
+        np.testing.assert_array_equal(diag["time"][()], np.array([0, 3, 6, 7]) * dt)
         np.testing.assert_array_equal(frames["x"][-1], f["state/particles/x"][()])
         np.testing.assert_array_equal(frames["speed"][()], np.linalg.norm(frames["v"][()], axis=-1))
         assert f["state/step"][()] == 7
@@ -100,7 +101,8 @@ def test_output_layout(tmp_path):
     # the stored config is the resolved one and reloads to the same values
     stored = tmp_path / "stored.toml"
     stored.write_text(config_text)
-    assert load_config(stored) == load_config("configs/rotating_disk.toml", SETTINGS)
+    assert load_config(stored) == load_config("configs/rotating_disk.toml",
+                                              [*SETTINGS, "time.diagnostics_every=3"])
 
 
 def test_xdmf_points_at_existing_datasets(tmp_path):
@@ -158,9 +160,11 @@ def test_cli_matches_library(tmp_path, scheme):
         expected.append(particle_diagnostics(p, grid, s.kernel))
     with h5py.File(out) as f:
         assert np.all(f["diagnostics/out_of_domain"][()] == 0)  # no clamping: the library steps hold
+        recorded = f["diagnostics/step"][()]  # every time.diagnostics_every steps, and the last
+        assert recorded[0] == 0 and recorded[-1] == 7
         for name in ("mass", "linear_momentum", "angular_momentum", "kinetic_energy",
                      "affine_kinetic_energy"):
-            want = np.stack([np.asarray(e[name]) for e in expected])
+            want = np.stack([np.asarray(e[name]) for e in expected])[recorded]
             np.testing.assert_allclose(f["diagnostics"][name][()], want, rtol=1e-12, atol=1e-14)
         x = f["frames/x"][()]
         np.testing.assert_allclose(x[-1], np.asarray(p.x), rtol=0, atol=1e-14)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from jaxapic import config as config_module
 from jaxapic.config import describe, load_config, parse_config, to_toml
 from jaxapic.options import ConfigError
 
@@ -36,6 +37,13 @@ def test_shipped_configs_load_and_round_trip(path, tmp_path):
         ({"grid": {"origin": [0, 0, 0]}}, "grid.origin = [0, 0, 0]: expected 2 numbers"),
         ({"time": {"steps": -1}}, "time.steps = -1: expected an integer >= 0"),
         ({"time": {"save_every": 0}}, "time.save_every = 0"),
+        ({"time": {"diagnostics_every": 0}}, "time.diagnostics_every = 0: expected an integer >= 1"),
+        ({"time": {"diagnostics_every": 2.5}}, "time.diagnostics_every = 2.5: expected an integer"),
+        ({"time": {"diagnostics_every": "auto"}}, 'time.diagnostics_every = "auto": expected an integer'),
+        ({"time": {"save_every": 10, "diagnostics_every": 4}},
+         "time.diagnostics_every = 4 with time.save_every = 10: time.save_every must be a multiple of "
+         "time.diagnostics_every (frames fall on diagnostics records); "
+         "allowed: a divisor of 10 (1, 2, 5, 10)"),
         ({"time": {"dt": -1e-3}}, 'time.dt = -0.001: expected a number or "auto" >= 0.0'),
         ({"time": {"cfl": 1.5}}, "time.cfl = 1.5: expected a number <= 1.0"),
         ({"time": {"dt": float("nan")}}, "time.dt = nan"),
@@ -64,6 +72,18 @@ def test_defaults_and_3d_vectors():
     assert config.make_grid().ndim == 3
     assert config.scene.params["angular_velocity"] == (0.0, 0.0, 2.0)
     assert parse_config({}).scheme.name == "apic"
+
+
+@pytest.mark.parametrize("save_every, given, expected", [
+    (10, None, 10), (25, None, 5), (7, None, 7), (13, None, 1), (100, None, 10), (1, None, 1),
+    (100, 20, 20), (10, 1, 1),
+])
+def test_diagnostics_every_default_divides_save_every(monkeypatch, save_every, given, expected):
+    """Absent, time.diagnostics_every is the largest divisor of save_every up to the default (here
+    10); given, it is kept."""
+    monkeypatch.setattr(config_module, "DIAGNOSTICS_EVERY", 10)
+    time = {"save_every": save_every} | ({} if given is None else {"diagnostics_every": given})
+    assert parse_config({"time": time}).time.diagnostics_every == expected
 
 
 def test_set_overrides_use_dotted_keys_and_toml_values():

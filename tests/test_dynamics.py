@@ -239,7 +239,8 @@ IMPACT_SCHEMES = ("flip", "mls_mpm")
 def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
     """No gravity, no walls: internal forces sum to zero on the grid, so momentum is conserved to
     round-off at every step, through the impact."""
-    run = experiment("colliding_disks", *SMALL_DISKS, f"scheme.name={scheme}").run()
+    run = experiment("colliding_disks", *SMALL_DISKS, f"scheme.name={scheme}",
+                     "time.diagnostics_every=1").run()
     d = run.diagnostics
     assert d["out_of_domain"].sum() == 0
     scale = np.sum(np.asarray(run.particles.mass)) * 2.0
@@ -349,7 +350,7 @@ COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p
                                   for p in sorted(Path("configs").glob("*.toml"))], ids=lambda p: p.stem)
 def test_every_config_runs_a_few_steps(path):
-    exp = build(load_config(path, ["time.steps=3"]))
+    exp = build(load_config(path, ["time.steps=3", "time.diagnostics_every=1"]))
     run = exp.run()
     assert run.diagnostics["mass"].shape == (4,), path
     assert all(np.all(np.isfinite(v)) for v in run.diagnostics.values()), path

@@ -242,7 +242,8 @@ def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it(
 
 def test_a_pressure_solve_that_does_not_converge_stops_the_run(tmp_path, capsys):
     code = main(["run", "configs/dam_break.toml", "--set", "physics.pressure_max_iterations=3",
-                 "--set", "time.steps=5", "--out", str(tmp_path / "r.h5"), "--quiet"])
+                 "--set", "time.steps=5", "--set", "time.diagnostics_every=1", "--out",
+                 str(tmp_path / "r.h5"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 1
     assert "step 1 " in err and "the pressure solve did not converge" in err and "after 3 iterations" in err

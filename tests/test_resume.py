@@ -43,8 +43,9 @@ def _datasets(path):
         return read_group(f), dict(f.attrs)
 
 
-DISKS = ["time.steps=47", "time.save_every=10", "grid.shape=[32,32]", "grid.dx=0.03125",
-         "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14"]
+# diagnostics every 5 steps: the cut file's rows past its checkpoint are found by /diagnostics/step
+DISKS = ["time.steps=47", "time.save_every=10", "time.diagnostics_every=5", "grid.shape=[32,32]",
+         "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14"]
 # an incompressible run: its State carries the pressure solve's stats as well
 SLOSHING = ["time.steps=47", "time.save_every=10", "grid.shape=[33,17]", "grid.dx=0.03125"]
 

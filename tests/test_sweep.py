@@ -16,8 +16,9 @@ from jaxapic.config import load_config
 from jaxapic.experiment import build
 from jaxapic.sweep import split_values
 
-SMALL = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
-         "scene.radius=0.14", "time.steps=60", "time.save_every=20"]
+# diagnostics every 5 steps: batches and single runs record the same steps
+SMALL = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
+         "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.steps=60", "time.save_every=20"]
 SETS = sum((["--set", s] for s in SMALL), [])
 
 

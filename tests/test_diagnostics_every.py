@@ -1,0 +1,189 @@
+"""``time.diagnostics_every``: records every k steps are exact, and nothing between them is lost.
+
+The records of a k > 1 run equal those of the k = 1 run bit for bit (float64); ``out_of_domain``
+sums the steps since the previous record, the pressure statistics keep their worst, a NaN that
+appears and vanishes between records still stops the run, naming the record; gradients run
+through a k > 1 loop (checkpointed reverse mode; forward mode in the slow suite).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxapic import Grid, make_particles, make_scheme
+from jaxapic import simulate as simulate_module
+from jaxapic.config import load_config
+from jaxapic.experiment import build
+from jaxapic.physics.boundary import Boundary
+from jaxapic.physics.fluid import PressureStats
+from jaxapic.plotting import record_axis
+from jaxapic.simulate import NonFiniteError, RunCollector, record_steps, run_segments, simulate, solve
+from jaxapic.step import Params, Physics, initial_state
+
+STEPS, SAVE_EVERY, EVERY = 14, 6, 3  # segments 6, 6, 2: the last solver step is shorter than k
+
+
+@pytest.mark.parametrize("first, length, every, expected", [
+    (0, 6, 3, [3, 6]), (6, 2, 3, [8]), (10, 7, 5, [15, 17]), (0, 1, 4, [1]), (4, 4, 1, [5, 6, 7, 8]),
+])
+def test_record_steps(first, length, every, expected):
+    assert record_steps(first, length, every).tolist() == expected
+
+
+def test_plots_use_the_recorded_steps():
+    """Records against time, or against step when time stands still (dt = 0)."""
+    t, axis = record_axis({"time": np.array([0.0, 0.3, 0.6]), "step": np.array([0, 3, 6])})
+    assert axis == "time" and t.tolist() == [0.0, 0.3, 0.6]
+    t, axis = record_axis({"time": np.zeros(3), "step": np.array([0, 3, 6])})
+    assert axis == "step" and t.tolist() == [0, 3, 6]
+
+
+@pytest.fixture(scope="module")
+def disks():
+    """Two disks flying apart off a 16^2 grid under gravity (no walls: particles get clamped), run
+    with diagnostics every step and every EVERY steps."""
+    config = load_config("configs/colliding_disks.toml", [
+        "grid.shape=[16,16]", "grid.dx=0.0625", "scene.center_a=[0.25,0.5]", "scene.center_b=[0.75,0.5]",
+        "scene.radius=0.15", "scene.velocity=[-3.0,0.0]", "physics.model=none", "physics.gravity=[0,-9.8]",
+        "time.dt=0.004"])
+    exp = build(config)
+    return {k: simulate(exp.scheme, exp.physics, exp.boundary, exp.grid, exp.particles, exp.params, exp.dt,
+                        STEPS, SAVE_EVERY, diagnostics_every=k) for k in (1, EVERY)}
+
+
+def test_records_equal_the_every_step_run_bit_for_bit(disks):
+    every, sparse = disks[1], disks[EVERY]
+    recorded = sparse.diagnostics["step"]
+    assert recorded.tolist() == [0, 3, 6, 9, 12, 14]
+    np.testing.assert_array_equal(sparse.diagnostics["time"], every.diagnostics["time"][recorded])
+    for name, values in every.diagnostics.items():
+        if name != "out_of_domain":
+            np.testing.assert_array_equal(sparse.diagnostics[name], values[recorded], err_msg=name)
+    for name in ("x", "v", "C", "step"):
+        np.testing.assert_array_equal(sparse.frames[name], every.frames[name], err_msg=name)
+    for a, b in zip(*(jax.tree.leaves(run.state.particles) for run in (sparse, every)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_out_of_domain_sums_the_steps_since_the_previous_record(disks):
+    clamped = disks[1].diagnostics["out_of_domain"]
+    recorded = disks[EVERY].diagnostics["step"]
+    assert np.count_nonzero(clamped[1:]) > 3  # the disks leave the grid
+    since = [clamped[a + 1:b + 1].sum() for a, b in zip(recorded[:-1], recorded[1:], strict=True)]
+    np.testing.assert_array_equal(disks[EVERY].diagnostics["out_of_domain"], [0, *since])
+
+
+# A stand-in step with scripted statistics (the new step's index n = state.step + 1): it clamps
+# n particles when n is a multiple of 3, its pressure solve takes 10 (n mod 4) iterations to a
+# residual 1e-9 (n mod 4) (both peak inside an interval of 4, not at its end) and fails at step
+# gravity[1]; at step gravity[0] v and the grid's energy are NaN, and the next step recovers (v
+# back to V0).
+GRID = Grid((6, 6), 0.2)
+V0 = np.full((4, 2), 0.25)
+
+
+def scripted_make_step(scheme, physics, boundary, grid):
+    def step(state, params, dt):
+        n = state.step + 1
+        nan_at, fail_at = params.gravity[0], params.gravity[1]
+        v = jnp.where(n == nan_at, jnp.nan, jnp.asarray(V0))
+        lap = (n % 4).astype(jnp.float64)
+        pressure = PressureStats((10 * (n % 4)).astype(jnp.int32), 1e-9 * lap, n != fail_at, 1e-3 * lap)
+        return dataclasses.replace(state, particles=state.particles.replace(v=v), step=n,
+                                   time=state.time + dt, pressure=pressure,
+                                   out_of_domain=jnp.where(n % 3 == 0, n, 0).astype(jnp.int32),
+                                   grid_kinetic_energy=jnp.where(n == nan_at, jnp.nan, n).astype(jnp.float64))
+
+    return step
+
+
+@pytest.fixture(scope="module")
+def scripted():
+    """run(nan_at, fail_at, check_finite) -> Run of 10 scripted steps, frames every 8, records every
+    4 (0, 4, 8, 10); one compile (of the scripted step, patched in for the call), cleared from the
+    jit cache afterwards."""
+    scheme = make_scheme("pic", "quadratic")
+    x = np.array([[0.4, 0.4], [0.6, 0.5], [0.5, 0.7], [0.7, 0.6]])
+    particles = scheme.prepare(make_particles(x, V0, mass=np.ones(4), volume=np.ones(4)))
+    state = initial_state(particles, scheme, GRID, Physics("none"))
+    state = dataclasses.replace(state, pressure=PressureStats.zero(jnp.float64))
+    simulate_module._advance.clear_cache()
+
+    def run(nan_at, fail_at, check_finite=False):
+        collect = RunCollector()
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(simulate_module, "make_step", scripted_make_step)
+            last = run_segments(scheme, Physics("none"), Boundary("none"), GRID, state,
+                                Params(gravity=jnp.asarray([nan_at, fail_at], jnp.float64)), 0.01, 10, 8,
+                                check_finite=check_finite, on_segment=collect, diagnostics_every=4)
+        return collect.run(last, 0.01, 10, 8)
+
+    yield run
+    simulate_module._advance.clear_cache()  # the scripted step must not serve later runs
+
+
+def test_records_summarise_the_steps_between_them(scripted):
+    d = scripted(nan_at=-1, fail_at=-1).diagnostics
+    assert d["step"].tolist() == [0, 4, 8, 10]
+    np.testing.assert_array_equal(d["out_of_domain"], [0, 3, 6, 9])  # n = 3 | 6 | 9, each in one interval
+    np.testing.assert_array_equal(d["pressure_iterations"], [0, 30, 30, 20])  # max of n mod 4, not the last
+    np.testing.assert_allclose(d["pressure_residual"], [0, 3e-9, 3e-9, 2e-9], rtol=1e-15)
+    np.testing.assert_allclose(d["divergence"], [0, 3e-3, 3e-3, 2e-3], rtol=1e-15)
+    np.testing.assert_array_equal(d["pressure_converged"], [1, 1, 1, 1])
+    np.testing.assert_array_equal(d["grid_kinetic_energy"][1:], [4, 8, 10])  # the recorded state's own
+    failed = scripted(nan_at=-1, fail_at=6).diagnostics
+    np.testing.assert_array_equal(failed["pressure_converged"], [1, 1, 0, 1])  # step 6 failed, inside 5..8
+
+
+def test_a_failed_pressure_solve_between_records_stops_the_run(scripted):
+    with pytest.raises(NonFiniteError, match=r"step 8 .*did not converge.*recorded every 4 steps.*"
+                                             r"arose in one of steps 5 to 8"):
+        scripted(nan_at=-1, fail_at=7, check_finite=True)
+
+
+def test_a_nan_that_vanishes_between_records_stops_the_run(scripted):
+    """NaN in v and the grid after step 6 only (step 7 sets them again): the records at 4 and 8 hold
+    finite states, yet the run stops at the record of step 8, which says where to look."""
+    with pytest.raises(NonFiniteError, match=r"step 8 \(t = 0\.08\): grid_kinetic_energy is not finite.*"
+                                             r"seen in the diagnostics recorded at step 8.*steps 5 to 8"):
+        scripted(nan_at=6, fail_at=-1, check_finite=True)
+    d = scripted(nan_at=6, fail_at=-1).diagnostics
+    assert np.isfinite(d["kinetic_energy"]).all() and np.isnan(d["grid_kinetic_energy"][2])
+
+
+def final_energy_gradient(every: int, adjoint) -> float:
+    """d KE / d dt after 3 steps of PIC (diagnostics every `every` steps) of 4 particles with
+    velocity V0 under gravity g: KE = 1/2 sum m |V0 + 3 g dt|^2 (PIC keeps a uniform field)."""
+    scheme = make_scheme("pic", "linear")
+    x = np.array([[0.4, 0.4], [0.6, 0.5], [0.5, 0.7], [0.7, 0.6]])
+    particles = scheme.prepare(make_particles(x, V0, mass=np.ones(4), volume=np.ones(4)))
+    state = initial_state(particles, scheme, GRID, Physics("none"))
+    params = Params(gravity=jnp.asarray([0.0, -9.8]))
+
+    def energy(dt):
+        return solve(state, params, dt, scheme, Physics("none"), Boundary("none"), GRID, 3,
+                     final=lambda s: 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v ** 2, -1)),
+                     save=lambda s: s.time, diagnostics_every=every, adjoint=adjoint)[0]
+
+    derivative = jax.grad if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) else jax.jacfwd
+    return float(derivative(energy)(0.01))
+
+
+EXPECTED = float(np.sum((V0 + 3 * 0.01 * np.array([0.0, -9.8])) @ (3 * np.array([0.0, -9.8]))))
+
+
+def test_checkpointed_reverse_mode_runs_through_a_k_loop():
+    """Intervals of 2 and 1 steps in reverse mode with 2 checkpoints: the exact derivative."""
+    grad = final_energy_gradient(2, diffrax.RecursiveCheckpointAdjoint(checkpoints=2))
+    np.testing.assert_allclose(grad, EXPECTED, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_forward_mode_runs_through_a_k_loop():
+    np.testing.assert_allclose(final_energy_gradient(2, diffrax.ForwardMode()), EXPECTED, rtol=1e-12)
