@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import tomllib
@@ -75,11 +76,11 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
         check_memory([exp], frames_held=False)
         state, start = exp.initial_state(), 0
         writer = RunWriter.create(path, to_toml(exp.resolved_config), __version__)
-    t = exp.config.time
+    t, devices = exp.config.time, exp.particle_devices
     log(f"jaxapic run: {exp.scheme.name} ({exp.scheme.kernel.name}), {exp.physics.model}, "
         f"{exp.grid.ndim}D grid {list(exp.grid.shape)}, {exp.particles.num} particles, "
         f"{t.steps} steps of dt = {exp.dt:.4g}, {exp.config.precision}, diagnostics every "
-        f"{t.diagnostics_every} steps"
+        f"{t.diagnostics_every} steps, particles on {devices} device(s)"
         + (f"; resuming {path} at step {start}" if resume is not None else ""))
 
     def write_segment(state, obs, steps):
@@ -92,7 +93,7 @@ def execute_run(config_path=None, overrides=(), init=None, out=None, log=print, 
     try:
         run_segments(exp.scheme, exp.physics, exp.boundary, exp.grid, state, exp.params, exp.dt, t.steps,
                      t.save_every, start=start, progress=progress, on_segment=write_segment,
-                     diagnostics_every=t.diagnostics_every)
+                     diagnostics_every=t.diagnostics_every, devices=devices)
     except NonFiniteError:
         writer.close()
         path.unlink(missing_ok=True)
@@ -200,8 +201,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def use_host_devices(args) -> None:
+    """As the ``jaxapic`` program (not when `main` is called with arguments): before JAX starts,
+    give a ``run`` as many host CPU devices as its config's ``devices`` asks (0: one per core), for
+    its particles to be split over. Nothing when XLA_FLAGS sets a host device count, when a backend
+    has started, or when the config does not load (the run reports that)."""
+    if args.command != "run" or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    from .config import load_config, parse_config
+    from .xla_setup import started_backends
+
+    try:
+        if args.resume is not None:
+            import h5py
+
+            with h5py.File(args.resume, "r") as f:
+                config = parse_config(tomllib.loads(f.attrs["config"]))
+        else:
+            config = load_config(args.config, list(args.set), args.init)
+    except Exception:  # noqa: BLE001  (execute_run reports a bad config or file)
+        return
+    count = config.devices or os.cpu_count() or 1
+    if count > 1 and not started_backends():
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", count)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if argv is None:
+        use_host_devices(args)
     try:
         if args.command == "run":
             execute_run(args.config, args.set, args.init, args.out, progress=not args.quiet,

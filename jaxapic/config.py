@@ -37,6 +37,10 @@ TOP_LEVEL = {
     "precision": Option("float64", "str", "dtype of the particle and grid state",
                         choices=("float64", "float32")),
     "seed": Option(0, "int", "seed of the sampling jitter", minimum=0),
+    "devices": Option(0, "int", "CPU devices a single run splits its particles over, one grid copy each, "
+                      "summed every step (collocated grid; the largest count <= this that divides the "
+                      "particle count); 0 = one per core (the jaxapic program starts that many host "
+                      "devices), 1 = off", minimum=0),
 }
 SECTIONS: dict[str, dict[str, Option]] = {
     "scheme": {
@@ -116,6 +120,7 @@ class Config:
 
     precision: str = "float64"
     seed: int = 0
+    devices: int = 0
     scheme: Any = SchemeConfig()
     grid: Any = GridConfig()
     time: Any = TimeConfig()
@@ -178,6 +183,7 @@ def parse_config(raw: dict) -> Config:
     return Config(
         precision=top["precision"],
         seed=top["seed"],
+        devices=top["devices"],
         scheme=SchemeConfig(**values["scheme"]),
         grid=GridConfig(**values["grid"]),
         time=TimeConfig(**values["time"]),

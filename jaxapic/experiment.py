@@ -7,6 +7,7 @@ Everything here happens before any compute, so bad input fails fast with a `Conf
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 
 import jax
@@ -50,13 +51,25 @@ class Experiment:
     def initial_state(self) -> State:
         return initial_state(self.particles, self.scheme, self.grid, self.physics, self.boundary)
 
+    @property
+    def particle_devices(self) -> int:
+        """How many devices a single run splits its particles over (``devices`` of the config):
+        on the CPU the largest count <= ``devices`` (0: one per core) and <= ``jax.device_count()``
+        that divides the particle count; 1 on a GPU (one device) and for the MAC grid."""
+        if self.physics.model == "incompressible" or jax.default_backend() != "cpu":
+            return 1
+        count = min(self.config.devices or os.cpu_count() or 1, jax.device_count())
+        while self.particles.num % count:
+            count -= 1
+        return count
+
     def run(self, steps: int | None = None, progress: bool = False) -> Run:
         steps = self.config.time.steps if steps is None else steps
         check_memory([self])
         t = self.config.time
         return simulate(self.scheme, self.physics, self.boundary, self.grid, self.particles, self.params,
                         self.dt, steps, t.save_every, progress=progress,
-                        diagnostics_every=t.diagnostics_every)
+                        diagnostics_every=t.diagnostics_every, devices=self.particle_devices)
 
 
 def check_memory(exps: list[Experiment], frames_held: bool = True) -> None:

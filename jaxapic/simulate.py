@@ -42,7 +42,7 @@ from .physics.fluid import PressureStats
 from .physics.materials import MaterialParams
 from .physics.stability import cfl_number
 from .schemes import SchemeParams, TransferScheme
-from .step import Params, Physics, State, initial_state, make_step
+from .step import Params, Physics, State, initial_state, make_step, shard_particles
 
 
 class NonFiniteError(RuntimeError):
@@ -226,7 +226,7 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
           adjoint: diffrax.AbstractAdjoint | None = None,
           progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None,
           final: Callable | None = None, max_steps: int | None = None,
-          diagnostics_every: int | None = None):
+          diagnostics_every: int | None = None, devices: int = 1):
     """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
     (ceil(length / k), ...), the `observe` diagnostics after every k = `diagnostics_every` steps
     and after the last (`record_steps`), recorded with ``SaveAt(steps=True, fn=...)``).
@@ -248,10 +248,16 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     solver steps' states, ``diffrax.ForwardMode()`` allows ``jax.jvp``. ``save(state)`` replaces
     the diagnostics by any pytree of the state recorded at the same steps (a tip trajectory, say);
     ``final(state)`` replaces the returned final state by any pytree of it (an objective: then no
-    copy of the state is saved at t1).
+    copy of the state is saved at t1). With `devices` > 1 the particles are split over the first
+    `devices` of ``jax.devices()``, each scattering into its own grid copy (``step.shard_particles``;
+    collocated grid, a particle count the device count divides).
     """
     dtype = state.particles.x.dtype
-    step = make_step(scheme, physics, boundary, grid)
+    if devices > 1:
+        step = shard_particles(lambda axis: make_step(scheme, physics, boundary, grid, axis),
+                               jax.devices()[:devices], state)
+    else:
+        step = make_step(scheme, physics, boundary, grid)
     native = lambda y: jax.tree.map(lambda a, like: a.astype(like.dtype), y, state)  # noqa: E731
     if save is None:
         look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
@@ -278,24 +284,26 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
 
 
 def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length,
-                 max_steps: int | None = None, diagnostics_every: int = 1):
+                 max_steps: int | None = None, diagnostics_every: int = 1, devices: int = 1):
     """`length` steps from `state`: (state, observations at `record_steps`, padded with inf to
     ceil(max_steps / diagnostics_every) rows for a traced `length` <= `max_steps`); `solve` with
     the default adjoint."""
     return solve(state, params, dt, scheme, physics, boundary, grid, length, max_steps=max_steps,
-                 diagnostics_every=diagnostics_every)
+                 diagnostics_every=diagnostics_every, devices=devices)
 
 
 STATIC = ("scheme", "physics", "boundary", "grid")
 
 
-@partial(jax.jit, static_argnames=STATIC + ("batched", "max_length", "every"))
-def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched, max_length, every):
-    """`length` (traced, <= the static `max_length`) steps, diagnostics every `every`: one compile
-    per run serves its frame intervals of every length (the last one is often shorter)."""
+@partial(jax.jit, static_argnames=STATIC + ("batched", "max_length", "every", "devices"))
+def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched, max_length, every,
+             devices=1):
+    """`length` (traced, <= the static `max_length`) steps, diagnostics every `every`, particles split
+    over `devices`: one compile per run serves its frame intervals of every length (the last one is
+    often shorter)."""
     length = jnp.asarray(length, jnp.int32)
     core = partial(advance_core, scheme=scheme, physics=physics, boundary=boundary, grid=grid, length=length,
-                   max_steps=max_length, diagnostics_every=every)
+                   max_steps=max_length, diagnostics_every=every, devices=devices)
     return jax.vmap(core)(state, params, dt) if batched else core(state, params, dt)
 
 
@@ -329,7 +337,7 @@ def _check_finite(obs: dict, steps: np.ndarray, since: np.ndarray, dt: float) ->
 def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid, state: State,
                  params: Params, dt, steps: int, save_every: int, *, start: int = 0,
                  batched: bool = False, check_finite: bool = True, progress: bool = False,
-                 on_segment: Callable | None = None, diagnostics_every: int = 1) -> State:
+                 on_segment: Callable | None = None, diagnostics_every: int = 1, devices: int = 1) -> State:
     """Advance `state` (at step `start`, a frame step) to step `steps`, one frame interval per call of
     the compiled loop, and return the final state.
 
@@ -339,7 +347,7 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
     the segment's start, and its end). When `start` is 0 the diagnostics of the initial state come
     first, as a segment of one record at step 0. With `check_finite` (single runs) a NaN or inf
     stops the run at the end of its segment with a NonFiniteError naming the step and quantity.
-    `progress` shows a tqdm bar with steps/s (on a terminal).
+    `progress` shows a tqdm bar with steps/s (on a terminal). `devices`: see `solve`.
     """
     from tqdm.auto import tqdm
 
@@ -357,7 +365,7 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
         max_length = max(1, min(save_every, steps))  # the same for a run and its resumed rest
         for length in segment_lengths(start, steps, save_every):
             state, obs = _advance(state, params, dt, scheme, physics, boundary, grid, length, batched,
-                                  max_length, diagnostics_every)
+                                  max_length, diagnostics_every, devices)
             recorded = record_steps(step, length, diagnostics_every)
             rows = (slice(None), slice(len(recorded))) if batched else slice(len(recorded))  # drop padding
             obs = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], obs)
@@ -408,7 +416,8 @@ class BatchCollector:
 
 def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
              particles: Particles, params: Params, dt, steps: int, save_every: int | None = None,
-             check_finite: bool = True, progress: bool = False, diagnostics_every: int = 1) -> Run:
+             check_finite: bool = True, progress: bool = False, diagnostics_every: int = 1,
+             devices: int = 1) -> Run:
     """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)``, compiled.
 
     `particles` should come from ``scheme.prepare``. `params` and `dt` are traced: new values reuse
@@ -429,7 +438,7 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     start = initial_state(particles, scheme, grid, physics, boundary)
     last = run_segments(scheme, physics, boundary, grid, start, params, dt, steps, save_every,
                         check_finite=check_finite, progress=progress, on_segment=collect,
-                        diagnostics_every=diagnostics_every)
+                        diagnostics_every=diagnostics_every, devices=devices)
     return collect.run(last, float(dt), steps, save_every)
 
 

@@ -452,4 +452,5 @@ def test_stored_config_records_the_dt_used(tmp_path):
         path.write_text(f.attrs["config"])
         stored = load_config(path)
         assert isinstance(stored.time.dt, float) and stored.time.dt > 0
-        assert f["diagnostics/time"][1] == pytest.approx(stored.time.dt)
+        assert f["diagnostics/step"][1] > 0  # the first record after step 0 (every k steps)
+        assert f["diagnostics/time"][1] == pytest.approx(f["diagnostics/step"][1] * stored.time.dt)

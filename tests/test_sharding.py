@@ -48,6 +48,16 @@ for name, (config, over) in CASES.items():
                  "speed": float(jnp.max(jnp.abs(a.particles.v))),
                  "ke": float(jnp.max(jnp.abs(ke_a - ke_b) / jnp.max(ke_a))),
                  "clamped_one": int(out_a.sum()), "clamped_two": int(out_b.sum())}
+# the wiring: a whole run (solve's loop with its diagnostics) with the config's devices = 2
+small = ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.count=256", "scene.particle_volume=0.0009765625",
+         "time.dt=0.0016", "time.steps=20", "time.save_every=10"]
+runs = {k: build(load_config("configs/mpm88.toml", [*small, f"devices={k}"])) for k in (1, 2)}
+one, two = runs[1].run(), runs[2].run()
+out["run"] = {"devices": [runs[1].particle_devices, runs[2].particle_devices],
+              "rows": len(two.diagnostics["kinetic_energy"]),
+              "ke": float(np.max(np.abs(one.diagnostics["kinetic_energy"] - two.diagnostics["kinetic_energy"])
+                                 / np.max(one.diagnostics["kinetic_energy"]))),
+              "x": float(np.max(np.abs(np.asarray(one.particles.x) - np.asarray(two.particles.x))))}
 print(json.dumps(out))
 """
 
@@ -69,3 +79,51 @@ def test_sharded_step_equals_the_one_device_step(sharded, case):
     assert r["clamped_one"] == r["clamped_two"], r
     if case == "mpm88 falling out":
         assert r["clamped_one"] > 0, r  # the clamp count is exercised
+
+
+def test_a_run_with_devices_2_splits_its_particles_and_matches_one_device(sharded):
+    r = sharded["run"]
+    assert r["devices"] == [1, 2] and r["rows"] == 5, r
+    assert r["ke"] < 1e-12 and r["x"] < 1e-13, r
+
+
+@pytest.mark.parametrize("requested, available, particles, cores, model, expected", [
+    (0, 4, 8, 4, "fluid_wc", 4),  # 0: one per core
+    (0, 2, 8, 4, "fluid_wc", 2),  # no more than JAX has
+    (3, 4, 8, 4, "fluid_wc", 2),  # the largest count <= 3 dividing 8
+    (4, 4, 9, 4, "fluid_wc", 3),
+    (2, 2, 7, 2, "fluid_wc", 1),  # a prime particle count: not split
+    (4, 4, 8, 4, "incompressible", 1),  # the MAC grid runs on one device
+])
+def test_particle_devices(monkeypatch, requested, available, particles, cores, model, expected):
+    from types import SimpleNamespace
+
+    import jaxapic.experiment as experiment
+
+    monkeypatch.setattr(experiment.jax, "device_count", lambda: available)
+    monkeypatch.setattr(experiment.os, "cpu_count", lambda: cores)
+    fake = SimpleNamespace(physics=SimpleNamespace(model=model), config=SimpleNamespace(devices=requested),
+                           particles=SimpleNamespace(num=particles))
+    assert experiment.Experiment.particle_devices.fget(fake) == expected
+
+
+def test_the_program_starts_the_host_devices_a_run_asks_for(monkeypatch):
+    """`main()` as the program sets jax_num_cpu_devices from the config before JAX starts; called
+    with arguments (a library caller, these tests) it leaves the process alone."""
+    import jaxapic.cli as cli
+    import jaxapic.xla_setup as xla_setup
+
+    calls = []
+    monkeypatch.setattr(cli, "execute_run", lambda *a, **k: None)
+    monkeypatch.setattr(xla_setup, "started_backends", lambda: frozenset())
+    monkeypatch.setattr("jax.config.update", lambda name, value: calls.append((name, value)))
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    for devices, expected in (("3", [("jax_num_cpu_devices", 3)]), ("1", [])):
+        calls.clear()
+        argv = ["jaxapic", "run", "configs/mpm88.toml", "--set", f"devices={devices}"]
+        monkeypatch.setattr(sys, "argv", argv)
+        assert cli.main() == 0
+        assert calls == expected
+    calls.clear()
+    assert cli.main(["run", "configs/mpm88.toml", "--set", "devices=3"]) == 0
+    assert calls == []
