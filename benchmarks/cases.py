@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import sys
@@ -21,6 +22,10 @@ from functools import partial
 import jax
 
 jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics in float64
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # as the jaxapic program does for the default devices = 0: one host device per core, for a run's
+    # particles to be split over (a no-op once a backend has started)
+    jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
 
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402
@@ -49,10 +54,11 @@ def elastic_block_3d(particles: int, cells: int, precision: str = "float32") -> 
 
 
 def loop(exp: Experiment, steps: int):
-    """`jaxapic run`'s loop: the step and the diagnostics every ``time.diagnostics_every`` steps."""
+    """`jaxapic run`'s loop: the step and the diagnostics every ``time.diagnostics_every`` steps, the
+    particles split over ``exp.particle_devices``."""
     return jax.jit(partial(solve, scheme=exp.scheme, physics=exp.physics, boundary=exp.boundary,
-                           grid=exp.grid, length=steps,
-                           diagnostics_every=exp.config.time.diagnostics_every))
+                           grid=exp.grid, length=steps, diagnostics_every=exp.config.time.diagnostics_every,
+                           devices=exp.particle_devices))
 
 
 def time_case(config: str, overrides: list[str], steps: int, repeats: int) -> dict:
@@ -72,6 +78,7 @@ def time_case(config: str, overrides: list[str], steps: int, repeats: int) -> di
     n = exp.particles.num
     return {"config": config, "overrides": overrides, "particles": n, "grid": list(exp.grid.shape),
             "scheme": exp.scheme.name, "kernel": exp.scheme.kernel.name, "precision": exp.config.precision,
+            "devices": exp.particle_devices,
             "steps": steps, "repeats": repeats, "compile_s": compile_s,
             "steps_per_s": {"median": statistics.median(rate), "min": rate[0], "max": rate[-1]},
             "updates_per_s": statistics.median(rate) * n,

@@ -4,7 +4,8 @@ For each size (particles, grid nodes per axis) the mpm88 config is scaled: dx = 
 dt = 2e-4 * dx / (1/128) (dt in proportion to dx keeps the CFL number (c + |v|) dt / dx of the 128^2
 config, 0.54; at 256^2 dt = 1e-4), particle_volume = (dx / 2)^2, the same
 falling block [0.2, 0.6]^2 with `particles` particles. jaxapic runs its own loop (``simulate.solve``,
-which also records the per-step diagnostics, as every jaxapic run does) jit-compiled for `steps`
+with its diagnostics every ``time.diagnostics_every`` steps and the particles split over the
+host's cores, as ``jaxapic run`` does) jit-compiled for `steps`
 steps, its compile timed apart; each peer is built from the same initial particles and warmed up
 (its compile timed apart). Then `repeats` rounds run jaxapic, Taichi, Warp, jaxapic, Taichi, Warp, ...
 each from the same initial particles (the peers are reloaded untimed before each run), each run
@@ -28,17 +29,16 @@ import os
 import platform
 import statistics
 import time
-from functools import partial
 
 import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics in float64
 
+from benchmarks.cases import loop as benchmarks_loop  # noqa: E402
 from benchmarks.cases import mpm88  # noqa: E402
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402
-from jaxapic.simulate import solve  # noqa: E402
 from jaxapic.step import make_step  # noqa: E402
 
 from .check_trajectories import PEERS, make_peer  # noqa: E402
@@ -60,8 +60,7 @@ class JaxapicRunner:
 
     def __init__(self, exp: Experiment, steps: int):
         self.exp, self.state = exp, exp.initial_state()
-        loop = jax.jit(partial(solve, scheme=exp.scheme, physics=exp.physics, boundary=exp.boundary,
-                               grid=exp.grid, length=steps))
+        loop = benchmarks_loop(exp, steps)  # jaxapic run's loop, as benchmarks.cases times it
         start = time.perf_counter()
         self.compiled = loop.lower(self.state, exp.params, exp.dt).compile()
         self.compile_s = time.perf_counter() - start
