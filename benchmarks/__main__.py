@@ -156,7 +156,8 @@ def main(argv=None):
     if "sizes" in sections:
         print("sizes:")
         table, _ = sizes_table(plan, args.repeats)
-        lines += ["## Sizes (jaxapic's loop: step + per-step diagnostics)", "", *table, ""]
+        lines += ["## Sizes (jaxapic run's loop: the step, diagnostics every time.diagnostics_every steps, "
+                  "particles over one device per core)", "", *table, ""]
         print("\n".join(table))
     if "schemes" in sections:
         print("schemes x kernels:")

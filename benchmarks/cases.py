@@ -1,5 +1,6 @@
 """One timed benchmark case: a config (with ``--set`` overrides) run through jaxapic's own loop
-(``simulate.solve``: the step and the per-step diagnostics, what ``jaxapic run`` executes).
+(``simulate.solve``: the step, the diagnostics every ``time.diagnostics_every`` steps and the
+particles split over the host's cores, what ``jaxapic run`` executes).
 
 The loop of `steps` steps is compiled once (``lower().compile()``, timed apart), run once to warm
 up, then `repeats` times from the same initial state with ``block_until_ready``. Reported: compile

@@ -220,8 +220,8 @@ def main(argv=None) -> list[str]:
              f"`python -m benchmarks.gpu{' --smoke' if args.smoke else ''}` on "
              f"{datetime.date.today().isoformat()}: "
              f"{device()}, {versions()}. steps/s are medians of {args.repeats} runs (min, max), compile time "
-             "apart, each run ended with `block_until_ready`; every run is jaxapic's loop (step + per-step "
-             "diagnostics).", "",
+             "apart, each run ended with `block_until_ready`; every run is jaxapic's loop (the step and "
+             "the diagnostics every time.diagnostics_every steps).", "",
              f"With the flag: XLA_FLAGS='{flags['with']}' (as `import jaxapic` leaves it; the flag is "
              f"{FTZ_ATOMICS_OPTION}, added only for jaxlib 0.10.2-0.11.0 with a CUDA plugin). Without: "
              f"{OPT_OUT_VARIABLE}=1, XLA_FLAGS='{flags['without']}', in a process of its own.", "",
