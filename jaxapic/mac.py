@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .grid import Grid, GridRows
-from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil, stencil_rows
+from .kernels import Kernel, Stencil, inertia_diagonal, inside_bounds, stencil_rows
 from .particles import Particles, from_rows, to_rows
 from .schemes.base import (
     GridSample,
@@ -67,12 +67,9 @@ class MACGrid:
     def face_grids(self) -> tuple[Grid, ...]:
         return tuple(self.face_grid(a) for a in range(self.ndim))
 
-    def stencils(self, x: Float[Array, "n d"], kernel: Kernel) -> tuple[Stencil, ...]:
-        """One stencil per velocity component, on that component's faces."""
-        return tuple(stencil(x, g, kernel) for g in self.face_grids)
-
     def stencils_rows(self, x: Float[Array, "d n"], kernel: Kernel) -> tuple[Stencil, ...]:
-        """`stencils` of positions given component-major, (d, n)."""
+        """One stencil per velocity component, on that component's faces, of positions given
+        component-major, (d, n)."""
         return tuple(stencil_rows(x, g, kernel) for g in self.face_grids)
 
     def inertia_rows(self, x: Float[Array, "n d"], kernel: Kernel) -> Float[Array, "n d d"]:
