@@ -24,12 +24,11 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics in float64
 
-from jaxapic.xla_setup import started_backends  # noqa: E402
+from jaxapic.xla_setup import start_host_devices  # noqa: E402
 
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "") and not started_backends():
-    # as the jaxapic program does for the default devices = 0: one host device per core, for a run's
-    # particles to be split over (left alone when imported after JAX started, as in the tests)
-    jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+# as the jaxapic program does for the default devices = 0: one host device per core, for a run's
+# particles to be split over (left alone when imported after JAX started, as in the tests)
+start_host_devices(os.cpu_count() or 1)
 
 from jaxapic.config import load_config  # noqa: E402
 from jaxapic.experiment import Experiment, build  # noqa: E402

@@ -206,10 +206,10 @@ def use_host_devices(args) -> None:
     give a ``run`` as many host CPU devices as its config's ``devices`` asks (0: one per core), for
     its particles to be split over. Nothing when XLA_FLAGS sets a host device count, when a backend
     has started, or when the config does not load (the run reports that)."""
-    if args.command != "run" or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+    if args.command != "run":
         return
     from .config import load_config, parse_config
-    from .xla_setup import started_backends
+    from .xla_setup import start_host_devices
 
     try:
         if args.resume is not None:
@@ -221,11 +221,7 @@ def use_host_devices(args) -> None:
             config = load_config(args.config, list(args.set), args.init)
     except Exception:  # noqa: BLE001  (execute_run reports a bad config or file)
         return
-    count = config.devices or os.cpu_count() or 1
-    if count > 1 and not started_backends():
-        import jax
-
-        jax.config.update("jax_num_cpu_devices", count)
+    start_host_devices(config.devices or os.cpu_count() or 1)
 
 
 def main(argv: list[str] | None = None) -> int:

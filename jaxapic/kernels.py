@@ -29,6 +29,12 @@ from jaxtyping import Array, Bool, Float, Int
 from .grid import Grid
 
 
+def node_offsets(support: int, ndim: int) -> np.ndarray:
+    """The offsets of a support^d stencil block from its first node, (support**d, d) int32, in
+    row-major order (itertools.product: the last axis fastest)."""
+    return np.array(list(itertools.product(range(support), repeat=ndim)), dtype=np.int32)
+
+
 @dataclass(frozen=True)
 class Kernel:
     """A B-spline kernel of the given polynomial order (1 linear, 2 quadratic, 3 cubic).
@@ -93,8 +99,8 @@ class Kernel:
         return jnp.full_like(f, 1.0 / self.inverse_inertia)
 
     def offsets(self, ndim: int) -> np.ndarray:
-        """Static stencil offsets, (support**d, d) int, from itertools.product (row-major)."""
-        return np.array(list(itertools.product(range(self.support), repeat=ndim)), dtype=np.int32)
+        """Static stencil offsets, (support**d, d) int (`node_offsets`)."""
+        return node_offsets(self.support, ndim)
 
 
 LINEAR = Kernel("linear", 1)
@@ -143,9 +149,7 @@ class Stencil(eqx.Module):
     @property
     def node(self) -> Int[Array, "n s d"]:
         """Node multi-indices of every stencil node, (n, s, d)."""
-        d = self.base.shape[0]
-        offsets = np.array(list(itertools.product(range(self.support), repeat=d)), dtype=np.int32)
-        return self.base.T[:, None, :] + offsets
+        return self.base.T[:, None, :] + node_offsets(self.support, self.base.shape[0])
 
 
 def sum_over_nodes(values: Float[Array, "... s n"], support: int) -> Float[Array, "... n"]:

@@ -67,13 +67,14 @@ def is_affected(jaxlib_version: str) -> bool:
     return parts is not None and AFFECTED_JAXLIB[0] <= parts[:3] <= AFFECTED_JAXLIB[1]
 
 
-def opted_out(value: str | None) -> bool:
-    """The opt-out variable's value as a bool; any value outside `OPT_OUT_VALUES` is an error."""
+def opted_out(value: str | None, variable: str = OPT_OUT_VARIABLE,
+              meaning: str = "1 skips the XLA:GPU float32 scatter-add workaround") -> bool:
+    """An opt-out variable's value as a bool; any value outside `OPT_OUT_VALUES` is an error naming
+    `variable` and, in `meaning`, what opting out does."""
     key = (value or "").strip().lower()
     if key not in OPT_OUT_VALUES:
         allowed = ", ".join(repr(v) for v in OPT_OUT_VALUES)
-        raise ConfigError(f"{OPT_OUT_VARIABLE}={value!r}: expected one of {allowed} (case-insensitive); "
-                          "1 skips the XLA:GPU float32 scatter-add workaround")
+        raise ConfigError(f"{variable}={value!r}: expected one of {allowed} (case-insensitive); {meaning}")
     return OPT_OUT_VALUES[key]
 
 
@@ -219,12 +220,7 @@ def decide_cpu_flags(xla_flags: str | None, opt_out: str | None,
         ConfigError: `opt_out` is not one of `OPT_OUT_VALUES`.
     """
     flags = xla_flags or ""
-    key = (opt_out or "").strip().lower()
-    if key not in OPT_OUT_VALUES:
-        allowed = ", ".join(repr(v) for v in OPT_OUT_VALUES)
-        raise ConfigError(f"{CPU_OPT_OUT_VARIABLE}={opt_out!r}: expected one of {allowed} "
-                          "(case-insensitive); 1 keeps XLA:CPU's YNNPACK reductions")
-    if OPT_OUT_VALUES[key]:
+    if opted_out(opt_out, CPU_OPT_OUT_VARIABLE, "1 keeps XLA:CPU's YNNPACK reductions"):
         return XlaFlagsDecision(None, f"{CPU_OPT_OUT_VARIABLE}={opt_out} (opted out)")
     if _YNN_FUSION_TYPE.search(flags):
         return XlaFlagsDecision(None, "XLA_FLAGS already sets --xla_cpu_experimental_ynn_fusion_type")
@@ -240,3 +236,16 @@ def apply_cpu_reduction_fix(environ: MutableMapping[str, str] = os.environ) -> X
     if decision.xla_flags is not None:
         environ["XLA_FLAGS"] = decision.xla_flags
     return decision
+
+
+def start_host_devices(count: int, environ: MutableMapping[str, str] = os.environ) -> bool:
+    """Give JAX `count` host CPU devices (``jax_num_cpu_devices``, for a run's particles to be split
+    over) unless `count` <= 1, XLA_FLAGS sets a host device count or a backend has started (then
+    it is too late, and the device count stays as it is); returns whether it did."""
+    if count <= 1 or "xla_force_host_platform_device_count" in environ.get("XLA_FLAGS", "") \
+            or started_backends():
+        return False
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", count)
+    return True
