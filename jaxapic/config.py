@@ -1,4 +1,4 @@
-"""Experiment configuration: TOML -> validated, frozen dataclasses (DESIGN.md Sec. 4).
+"""Experiment configuration: TOML -> validated, frozen dataclasses (docs/design.md §4).
 
 Every key is an `Option` with a default and a one-line doc (`describe()` prints them all).
 Unknown keys, wrong types, out-of-range values and impossible combinations are `ConfigError`s

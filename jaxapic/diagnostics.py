@@ -1,4 +1,4 @@
-"""Conserved quantities and energies of particles and grids (DESIGN.md Sec. 3 and 4).
+"""Conserved quantities and energies of particles and grids (docs/design.md §3 and 4).
 
 Particle angular momentum about the origin counts the affine part (Jiang et al. 2015, Sec. 5.3):
 

@@ -1,6 +1,6 @@
 """HDF5 files: initial states in, run results out (with an XDMF sidecar for ParaView).
 
-Layouts are the public contract of DESIGN.md Sec. 4:
+Layouts are the public contract of docs/design.md §4:
 
     initial state   /particles/{x (N,d), v (N,d), mass (N,), volume (N,)}, optional C, F (N,d,d)
     run output      /diagnostics/<name> (T, ...) float64, one row per recorded step: /diagnostics/step

@@ -111,7 +111,7 @@ def segment_lengths(start: int, steps: int, save_every: int) -> list[int]:
 
 
 def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme, physics: Physics):
-    """Every diagnostic of a state (DESIGN.md Sec. 4), accumulated in float64 when enabled."""
+    """Every diagnostic of a state (docs/design.md §4), accumulated in float64 when enabled."""
     p = state.particles
     staggered = physics.model == "incompressible"
     inertia = MACGrid(grid).inertia_rows(p.x, scheme.kernel) if staggered else None

@@ -1,4 +1,4 @@
-"""`jaxapic run`: the output layout of DESIGN.md Sec. 4, its agreement with the library, bad input."""
+"""`jaxapic run`: the output layout of docs/design.md §4, its agreement with the library, bad input."""
 
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def random_init(path, n=40, d=2, seed=1, with_C=True):
 
 
 def test_output_layout(tmp_path):
-    """DESIGN.md Sec. 4 key by key: every group, dataset, shape, dtype and root attribute; the
+    """docs/design.md §4 key by key: every group, dataset, shape, dtype and root attribute; the
     diagnostics recorded every 3 steps and at the last, their steps in /diagnostics/step."""
     code, out = run_cli(tmp_path, *SMALL, *sets("time.diagnostics_every=3"))
     assert code == 0

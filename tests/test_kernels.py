@@ -1,4 +1,4 @@
-"""Property tests of the B-spline kernels and stencils (DESIGN.md Sec. 3), the Grid validation and
+"""Property tests of the B-spline kernels and stencils (docs/design.md §3), the Grid validation and
 the name look-ups. Random positions come from a hypothesis-drawn seed; shapes are fixed."""
 
 import functools

@@ -15,7 +15,7 @@ with tau = P F^T from the closed-form first Piola stresses (J = det F):
     fixed-corotated  P = 2 mu (F - R) + lambda (J - 1) J F^-T     (R = U V^T from numpy's SVD)
     neo-Hookean      P = mu (F - F^-T) + lambda log(J) F^-T
 
-FLIP / PIC-FLIP G2P (DESIGN.md Sec. 3): v_p <- a (v_p + sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i.
+FLIP / PIC-FLIP G2P (docs/design.md §3): v_p <- a (v_p + sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i.
 
 The B-spline weights here are the kernels' distance forms N(r), r = (x_p - x_i) / dx, not the
 library's per-stencil polynomials.

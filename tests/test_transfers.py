@@ -1,4 +1,4 @@
-"""Property tests of the transfers (DESIGN.md Sec. 3): P2G and Δt = 0 round trips (P2G, then G2P
+"""Property tests of the transfers (docs/design.md §3): P2G and Δt = 0 round trips (P2G, then G2P
 with before = after = the P2G grid) conserve what each scheme promises, APIC keeps affine fields,
 empty nodes stay finite, and p2g / g2p compose with jit, vmap and grad.
 

@@ -1,7 +1,7 @@
 """The interface every transfer scheme implements, and the stencil scatter/gather they share.
 
 A scheme is a frozen (hashable, static) dataclass holding its kernel. All schemes have the
-same two stages (DESIGN.md Sec. 3):
+same two stages (docs/design.md §3):
 
     p2g(particles, grid, params) -> GridState
     g2p(particles, before, after, grid, params) -> Particles
