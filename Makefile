@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-all lint bench bench-gpu clean
+.PHONY: install demo test test-all lint docs bench bench-gpu clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,5 +42,11 @@ bench-gpu: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# the documentation site (mkdocs.yml, docs/) into site/: the config table regenerated from
+# jaxapic.config.describe() first, then a build that fails on any warning
+docs: $(STAMP)
+	$(BIN)/python docs/gen_config_table.py
+	$(BIN)/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) results .pytest_cache .hypothesis
+	rm -rf $(VENV) results site .pytest_cache .hypothesis

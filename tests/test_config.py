@@ -106,6 +106,4 @@ def test_describe_lists_every_key():
         assert f"`{key}`" in text
 
 
-def test_readme_config_table_is_current():
-    """README's table of config keys is `jaxapic config --describe`, as generated."""
-    assert describe() in Path("README.md").read_text()
+# docs/config.md's table of config keys is checked against describe() in tests/test_docs.py

@@ -160,7 +160,7 @@ def test_extrapolation_fills_air_faces_layer_by_layer():
 
 def test_pressure_tolerance_has_one_default_for_library_and_configs():
     """`Physics()` leaves the tolerance to the precision and configs resolve it with the same
-    function: 1e-8 in float64, 1e-5 in float32 (literal numbers, as README and config.py say)."""
+    function: 1e-8 in float64, 1e-5 in float32 (literal numbers, as docs/guide.md and config.py say)."""
     assert Physics("incompressible").pressure_tolerance is None
     assert fluid.pressure_tolerance(None, jnp.float64) == 1e-8
     assert fluid.pressure_tolerance(None, "float32") == 1e-5
