@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 from benchmarks.cases import elastic_block_3d, mpm88, time_case  # noqa: E402
 from benchmarks.peers.timing import machine  # noqa: E402
 from jaxapic import KERNELS, SCHEMES  # noqa: E402
-from jaxapic.io import markdown_table, write_text  # noqa: E402
+from jaxapic.app.reports import markdown_table, write_text  # noqa: E402
 
 FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88", 262144, 512, 8),
                   ("elastic block 3D", 32768, 64, 10)],

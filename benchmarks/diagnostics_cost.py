@@ -30,19 +30,18 @@ import jax
 jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics in float64
 
 from benchmarks.cases import mpm88  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import Experiment, build  # noqa: E402
-from jaxapic.io import markdown_table  # noqa: E402
-from jaxapic.simulate import solve  # noqa: E402
-from jaxapic.step import make_step  # noqa: E402
+from jaxapic.app.build import Experiment, build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.reports import markdown_table  # noqa: E402
+from jaxapic.loop import solve  # noqa: E402
 
 EVERY = (1, 2, 5, 10, 20, 50)
 
 
 def loops(exp: Experiment, steps: int) -> dict:
     """name -> f(state, params, dt), the cases of the module docstring."""
-    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
-    run = partial(solve, scheme=exp.scheme, physics=exp.physics, boundary=exp.boundary, grid=exp.grid,
+    step = exp.model.step_function()
+    run = partial(solve, model=exp.model,
                   length=steps)
 
     def bare(state, params, dt):

@@ -22,11 +22,12 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from jaxapic import mac  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.dynamics import wall_thickness  # noqa: E402
+from jaxapic.dynamics.incompressible import accelerate_faces  # noqa: E402
+from jaxapic.loop import solve  # noqa: E402
 from jaxapic.physics import fluid  # noqa: E402
-from jaxapic.simulate import solve  # noqa: E402
-from jaxapic.step import accelerate_faces, wall_thickness  # noqa: E402
 
 CASES = {"2d": ("configs/dam_break.toml", 128), "3d": ("configs/dam_break_3d.toml", 64)}
 
@@ -58,7 +59,7 @@ def timed(f, *args, repeats: int):
 def projection_inputs(exp, state):
     """P2G, gravity and labels of `state`: what the pressure projection of its next step gets."""
     grid = mac.MACGrid(exp.grid)
-    solid = fluid.solid_cells(grid, wall_thickness(exp.boundary))
+    solid = fluid.solid_cells(grid, wall_thickness(exp.model.walls))
     faces = fluid.open_faces(solid)
     p = state.particles
     velocity = accelerate_faces(mac.p2g(exp.scheme, p, grid), faces, exp.params.gravity, exp.dt)
@@ -69,14 +70,14 @@ def measure(dim: str, cells: int, steps: int, warmup: int, repeats: int, precisi
     config, _ = CASES[dim]
     exp = build(load_config(config, case_overrides(dim, cells, precision)))
     def advance(state, length):
-        return solve(state, exp.params, exp.dt, exp.scheme, exp.physics, exp.boundary, exp.grid, length)
+        return solve(state, exp.params, exp.dt, exp.model, length)
 
     state = exp.initial_state()
     if warmup:
         state, _ = jax.jit(partial(advance, length=warmup))(state)
     compile_s, step_times = timed(jax.jit(partial(advance, length=steps)), state, repeats=repeats)
     grid, faces, velocity, labels = projection_inputs(exp, state)
-    ph = exp.physics
+    ph = exp.model.dynamics
     project = jax.jit(lambda u, labels: fluid.project(u, labels, faces, grid, exp.dt, ph.pressure_tolerance,
                                                         ph.pressure_max_iterations))
     _, solve_times = timed(project, velocity, labels, repeats=repeats)

@@ -46,12 +46,12 @@ import jax.numpy as jnp
 from benchmarks.__main__ import FULL as BENCH_PLAN
 from benchmarks.cases import elastic_block_3d, mpm88, time_case
 from benchmarks.gradient_cost import measure
-from jaxapic.config import load_config
-from jaxapic.experiment import build
-from jaxapic.gradients import run_objective
-from jaxapic.io import markdown_table, write_text
-from jaxapic.simulate import solve
-from jaxapic.sweep import plan as sweep_plan
+from jaxapic.app.build import build
+from jaxapic.app.config import load_config
+from jaxapic.app.grad import experiment_objective
+from jaxapic.app.reports import markdown_table, write_text
+from jaxapic.app.sweep import plan as sweep_plan
+from jaxapic.loop import solve
 from jaxapic.xla_setup import (
     FTZ_ATOMICS_OPTION,
     OPT_OUT_VARIABLE,
@@ -113,7 +113,7 @@ def batch_cases(plan: dict, repeats: int):
     stack = lambda trees: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)  # noqa: E731
     inputs = (stack([e.initial_state() for e in exps]), stack([e.params for e in exps]),
               jnp.asarray([e.dt for e in exps], first.particles.x.dtype))
-    run = partial(solve, scheme=first.scheme, physics=first.physics, boundary=first.boundary, grid=first.grid,
+    run = partial(solve, model=first.model,
                   length=steps)
     compile_s, median, low, high, memory = measure(jax.vmap(run), inputs, repeats)
     yield {"case": f"sweep batch of {batch} (bulk_modulus)", "particles": particles, "grid": [cells, cells],
@@ -123,7 +123,7 @@ def batch_cases(plan: dict, repeats: int):
     exp = build(load_config(MPM88, [*mpm88(particles, cells), f"time.steps={steps}"]))
     inputs = (exp.particles, exp.params, exp.dt)
     adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
-    objective = run_objective(exp, "final_kinetic_energy", adjoint=adjoint)
+    objective = experiment_objective(exp, "final_kinetic_energy", adjoint=adjoint)
     compile_s, median, low, high, memory = measure(jax.value_and_grad(objective, argnums=1), inputs, repeats)
     yield {"case": f"final kinetic energy and its gradient by params, checkpoints={checkpoints}",
            "particles": particles, "grid": [cells, cells], "steps": steps, "compile_s": compile_s,

@@ -25,9 +25,9 @@ jax.config.update("jax_enable_x64", True)
 
 import diffrax  # noqa: E402
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.gradients import run_objective  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.grad import experiment_objective  # noqa: E402
 
 
 def measure(fn, args, repeats):
@@ -59,12 +59,12 @@ def main(argv=None):
           f"{platform.processor() or platform.machine()}; median of {args.repeats} (min, max)")
     print(f"{'':28s} {'compile s':>9s} {'run s':>8s} {'(min, max)':>16s} {'vs forward':>10s} "
           f"{'memory MB':>10s} {'vs forward':>10s}")
-    forward = run_objective(exp, "final_kinetic_energy")
+    forward = experiment_objective(exp, "final_kinetic_energy")
     base = measure(forward, inputs, args.repeats)
     rows = [("forward", base)]
     for k in [args.steps, *args.checkpoints]:
         adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=k)
-        f = run_objective(exp, "final_kinetic_energy", adjoint=adjoint)
+        f = experiment_objective(exp, "final_kinetic_energy", adjoint=adjoint)
         label = f"gradient, checkpoints={k}" + (" (all)" if k == args.steps else "")
         rows.append((label, measure(jax.grad(f, argnums=1), inputs, args.repeats)))
     for label, (c, med, lo, hi, peak) in rows:

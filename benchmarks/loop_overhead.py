@@ -1,6 +1,6 @@
 """Forward cost of the diffrax time loop against a plain ``lax.scan`` of the same step.
 
-jaxapic's one time loop is ``simulate.solve`` (``diffrax.diffeqsolve`` with `StepSolver`,
+jaxapic's one time loop is ``loop.solve`` (``diffrax.diffeqsolve`` with `StepSolver`,
 ``SaveAt(steps=True, fn=observe)``), so that gradients get diffrax's checkpointed adjoint. This
 measures what that costs a forward run: both loops take the same steps and record the same
 diagnostics; each is compiled once (timed apart), then run ``--repeats`` times interleaved, with
@@ -20,25 +20,24 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.simulate import observe, solve  # noqa: E402
-from jaxapic.step import make_step  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.loop import solve  # noqa: E402
 
 
 def scan_loop(state, params, dt, exp, length):
     """The reference: the same step and diagnostics in a ``lax.scan``."""
-    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+    step = exp.model.step_function()
 
     def one(s, _):
         s = step(s, params, dt)
-        return s, observe(s, params, dt, exp.grid, exp.scheme, exp.physics)
+        return s, exp.model.observe(s, params, dt)
 
     return jax.lax.scan(one, state, None, length)
 
 
 def diffrax_loop(state, params, dt, exp, length):
-    return solve(state, params, dt, exp.scheme, exp.physics, exp.boundary, exp.grid, length)
+    return solve(state, params, dt, exp.model, length)
 
 
 def main(argv=None):

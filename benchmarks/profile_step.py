@@ -20,9 +20,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from benchmarks.cases import mpm88  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.step import make_step  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
 
 
 def op_stages(hlo: str) -> dict[str, str]:
@@ -44,7 +43,7 @@ def main(argv=None):
     overrides = mpm88(args.particles, args.cells) + [f"scheme.name={args.scheme}"]
     exp = build(load_config("configs/mpm88.toml", overrides))
     state = exp.initial_state()
-    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+    step = exp.model.step_function()
     steps = args.steps
     run = jax.jit(lambda s: jax.lax.fori_loop(0, steps, lambda i, s: step(s, exp.params, exp.dt), s))
     compiled = run.lower(state).compile()

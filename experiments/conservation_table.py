@@ -36,11 +36,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic import KERNELS, SCHEMES  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.options import ConfigError, name_list  # noqa: E402
+from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 from jaxapic.diagnostics import momentum_scales  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
-from jaxapic.options import ConfigError, name_list  # noqa: E402
 
 TRIPS = 100
 # The scenes, as --set overrides of the default config, per dimension.

@@ -31,9 +31,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic import make_particles, make_scheme  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.io import read_run, save_figure, write_csv  # noqa: E402
-from jaxapic.sweep import run_sweep  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.reports import save_figure, write_csv  # noqa: E402
+from jaxapic.app.runfiles import read_run  # noqa: E402
+from jaxapic.app.sweep import run_sweep  # noqa: E402
 
 CONFIG = "configs/colliding_disks.toml"
 SETTINGS = ["scheme.name=pic_flip", "time.save_every=1500"]

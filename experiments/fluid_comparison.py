@@ -34,10 +34,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.app.runfiles import read_run  # noqa: E402
+from jaxapic.app.sweep import run_sweep  # noqa: E402
+from jaxapic.dynamics import wall_thickness  # noqa: E402
 from jaxapic.physics.boundary import Boundary  # noqa: E402
-from jaxapic.step import wall_thickness  # noqa: E402
-from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 SCENES = {"dam_break": "configs/dam_break.toml", "taylor_green_vortex": "configs/taylor_green_vortex.toml"}

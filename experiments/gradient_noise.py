@@ -29,10 +29,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.gradients import run_objective  # noqa: E402
-from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.grad import experiment_objective  # noqa: E402
+from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "apic", "mls_mpm")
 SETTINGS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
@@ -49,7 +49,7 @@ def seed_gradients(name: str, seeds: int, steps: int):
     if len(dts) != 1:  # the auto dt depends on the particles only through the max speed
         raise ValueError(f"seeds give different dt: {dts}")
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *[e.particles for e in exps])
-    f = run_objective(exp, "final_kinetic_energy")
+    f = experiment_objective(exp, "final_kinetic_energy")
 
     def per_seed(particles):
         value, g = jax.value_and_grad(f, argnums=1)(particles, exp.params, exp.dt)

@@ -4,7 +4,7 @@ The bar of ``configs/vibrating_bar.toml`` (E = 1e4) is run once to record the me
 particles after every step over half a period; then, starting at E = E_true / 2, Adam
 (`jaxapic.optimize.adam`, on log E) minimises the mean squared difference between the simulated
 and recorded tip trajectories. The gradient is reverse mode through the whole run
-(``simulate.solve``, ``diffrax.RecursiveCheckpointAdjoint``). Stops when E is within
+(``loop.solve``, ``diffrax.RecursiveCheckpointAdjoint``). Stops when E is within
 --tolerance of the truth or after --iterations. Writes inverse_youngs_modulus.png (loss and E
 per iteration) and .csv.
 
@@ -29,11 +29,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.io import save_figure, write_csv  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.reports import save_figure, write_csv  # noqa: E402
+from jaxapic.loop import solve  # noqa: E402
 from jaxapic.optimize import adam  # noqa: E402
-from jaxapic.simulate import solve  # noqa: E402
 
 QUICK = ["grid.shape=[40,20]", "grid.dx=0.025", "scene.width=0.15"]
 
@@ -51,7 +51,7 @@ def tip_loss(exp, steps: int):
 
     def trajectory(log_E):
         params = eqx.tree_at(lambda p: p.material.youngs_modulus, exp.params, jnp.exp(log_E))
-        return solve(state, params, exp.dt, exp.scheme, exp.physics, exp.boundary, exp.grid, steps,
+        return solve(state, params, exp.dt, exp.model, steps,
                      save=tip_x)[1]
 
     def loss(log_E, target):

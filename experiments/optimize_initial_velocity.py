@@ -31,10 +31,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import build  # noqa: E402
-from jaxapic.gradients import objective_function  # noqa: E402
-from jaxapic.io import save_figure  # noqa: E402
+from jaxapic.app.build import build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.app.grad import objective_function  # noqa: E402
+from jaxapic.app.reports import save_figure  # noqa: E402
 
 SETTINGS = ["grid.shape=[48,48]", "grid.dx=0.020833333333333332", "physics.model=elastic",
             "physics.youngs_modulus=2000", "physics.poisson_ratio=0.3", "physics.gravity=[0,-9.8]",

@@ -30,10 +30,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from jaxapic import SCHEMES  # noqa: E402
+from jaxapic.app.options import ConfigError, name_list  # noqa: E402
+from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.app.runfiles import read_run  # noqa: E402
+from jaxapic.app.sweep import run_sweep  # noqa: E402
 from jaxapic.diagnostics import total_energy  # noqa: E402
-from jaxapic.io import markdown_table, read_run, save_figure, write_csv, write_text  # noqa: E402
-from jaxapic.options import ConfigError, name_list  # noqa: E402
-from jaxapic.sweep import run_sweep  # noqa: E402
 
 SCENES = {
     "colliding_disks": "configs/colliding_disks.toml",

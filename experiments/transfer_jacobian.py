@@ -29,7 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, sample_ball  # noqa: E402
-from jaxapic.io import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 
 SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import no_type_check
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -16,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 
+@no_type_check  # __init__ takes any input and validates it in __post_init__, naming the bad field
 @dataclass(frozen=True)
 class Grid:
     """Static description of a regular grid.

@@ -114,7 +114,7 @@ def get_kernel(name: str | Kernel) -> Kernel:
     if isinstance(name, Kernel):
         return name
     if name not in KERNELS:
-        raise ValueError(f"scheme.kernel = {name!r}: unknown kernel; allowed: {', '.join(KERNELS)}")
+        raise ValueError(f"unknown kernel {name!r}; allowed: {', '.join(KERNELS)}")
     return KERNELS[name]
 
 

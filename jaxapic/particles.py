@@ -33,8 +33,11 @@ class Particles(eqx.Module):
         B: C_p D_p, (n, d, d), length^2/time, with the D_p of the stencil C_p was fitted on (row a:
             component a's stencil on the MAC grid), carried between steps by the affine schemes
             with the linear kernel, whose D_p depends on the position (Jiang et al. 2015, Sec. 5.3);
-            P2G applies it as B_p grad w_ip. None otherwise, and None in a new state: `initial_state`
+            P2G applies it as B_p grad w_ip. None otherwise, and None in a new state: ``Model.init``
             fills it from C at the current positions (``TransferScheme.with_moment``).
+        internal: a material's per-particle internal state, {name: (n, ...)} (``Material.internal_state``,
+            updated by its return mapping; plasticity); empty for the elastic materials. Steps,
+            checkpoints and files carry it as they carry every other field.
     """
 
     x: Float[Array, "n d"]
@@ -45,6 +48,7 @@ class Particles(eqx.Module):
     F: Float[Array, "n d d"]
     J: Float[Array, " n"]
     B: Float[Array, "n d d"] | None = None
+    internal: dict[str, Array] = eqx.field(default_factory=dict)
 
     @property
     def num(self) -> int:
@@ -55,15 +59,25 @@ class Particles(eqx.Module):
         return self.x.shape[1]
 
     def replace(self, **fields) -> Particles:
-        """A copy with the given fields replaced (None fields, such as an absent B, included)."""
-        return dataclasses.replace(self, **fields)
+        """A copy with the given fields replaced (None fields, such as an absent B, included).
+
+        Built as pytree unflattening builds one, not through ``__init__``: the copy may be in the
+        `to_rows` layout, and the jaxtyping checks of ``__init__`` (the test suite's import hook)
+        know the public layout's shapes only."""
+        unknown = set(fields) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise TypeError(f"Particles has no field(s) {sorted(unknown)}")
+        new = object.__new__(Particles)
+        for f in dataclasses.fields(self):
+            object.__setattr__(new, f.name, fields.get(f.name, getattr(self, f.name)))
+        return new
 
 
 def to_rows(particles: Particles) -> Particles:
     """The component-major ("rows") layout the step computes in: the particle axis moved last, so x and
-    v are (d, n), C, F and B (d, d, n), mass, volume and J stay (n,). Every per-particle quantity is
-    then a contiguous (n,) row (structure of arrays), which XLA:CPU fuses into vectorised loops;
-    the public layout, particle axis first, is for users, files and diagnostics."""
+    v are (d, n), C, F and B (d, d, n), mass, volume and J stay (n,), internal entries likewise. Every
+    per-particle quantity is then a contiguous (n,) row (structure of arrays), which XLA:CPU fuses
+    into vectorised loops; the public layout, particle axis first, is for users, files and diagnostics."""
     return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), particles)
 
 

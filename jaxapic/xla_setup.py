@@ -28,7 +28,10 @@ import re
 from collections.abc import Collection, MutableMapping
 from dataclasses import dataclass
 
-from .options import ConfigError
+
+class OptOutError(ValueError):
+    """An opt-out environment variable has a value that is not one of `OPT_OUT_VALUES`."""
+
 
 FTZ_ATOMICS_OPTION = "-nvptx-allow-ftz-atomics"
 AFFECTED_JAXLIB = ((0, 10, 2), (0, 11, 0))  # first and last affected release, inclusive
@@ -74,7 +77,7 @@ def opted_out(value: str | None, variable: str = OPT_OUT_VARIABLE,
     key = (value or "").strip().lower()
     if key not in OPT_OUT_VALUES:
         allowed = ", ".join(repr(v) for v in OPT_OUT_VALUES)
-        raise ConfigError(f"{variable}={value!r}: expected one of {allowed} (case-insensitive); {meaning}")
+        raise OptOutError(f"{variable}={value!r}: expected one of {allowed} (case-insensitive); {meaning}")
     return OPT_OUT_VALUES[key]
 
 
@@ -134,7 +137,7 @@ def decide_xla_flags(jaxlib_version: str, cuda_plugin: bool, xla_flags: str | No
         started_platforms: the platforms of the JAX backends already started (empty: none yet).
 
     Raises:
-        ConfigError: `opt_out` is not one of `OPT_OUT_VALUES`.
+        OptOutError: `opt_out` is not one of `OPT_OUT_VALUES`.
         GpuAtomicsFixError: the fix is needed but a CUDA backend already started without it.
     """
     flags = xla_flags or ""
@@ -217,7 +220,7 @@ def decide_cpu_flags(xla_flags: str | None, opt_out: str | None,
     once a backend has started (XLA read XLA_FLAGS then; only speed is at stake, so no error).
 
     Raises:
-        ConfigError: `opt_out` is not one of `OPT_OUT_VALUES`.
+        OptOutError: `opt_out` is not one of `OPT_OUT_VALUES`.
     """
     flags = xla_flags or ""
     if opted_out(opt_out, CPU_OPT_OUT_VARIABLE, "1 keeps XLA:CPU's YNNPACK reductions"):

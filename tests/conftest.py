@@ -7,6 +7,9 @@ Compile time is most of the suite's time, so the pytest-xdist workers of a run s
 persistent compilation cache: a program compiled by one worker (or rebuilt by another test) is
 loaded, not compiled again. (Lower XLA optimisation levels were measured too: they compile 10-15%
 faster and run the longer tests up to 2x slower, a loss overall.)
+
+Every jaxapic function is checked against its jaxtyping annotations, shapes included
+(``tests/typecheck.py``: jaxtyping's import hook with beartype; ``JAXAPIC_TYPECHECK=0`` turns it off).
 """
 
 import os
@@ -15,7 +18,10 @@ import tempfile
 from pathlib import Path
 
 import jax  # noqa: E402
+import typecheck  # noqa: E402  (tests/typecheck.py)
 
+# jaxtyping's shape checks on every jaxapic function: before anything imports jaxapic
+typecheck.install()
 jax.config.update("jax_enable_x64", True)
 # one cache per test run (every xdist worker of a run shares PYTEST_XDIST_TESTRUNUID)
 COMPILATION_CACHE = Path(tempfile.gettempdir()) / (

@@ -26,9 +26,11 @@ from conftest import GRIDS
 from jaxapic import KERNELS, make_particles, make_scheme, sample_ball
 from jaxapic import mac as staggered
 from jaxapic.diagnostics import grid_diagnostics, momentum_scales, particle_diagnostics
+from jaxapic.dynamics import Incompressible
+from jaxapic.materials import FixedCorotated, MaterialParams
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import MaterialParams
-from jaxapic.step import Params, Physics, initial_state, make_step
+from jaxapic.state import Params
 
 STEPS, DT = 100, 2e-3
 TOLERANCE = 1e-13  # relative to momentum_scales "L"
@@ -70,9 +72,11 @@ def trajectory(scheme_name: str, kernel: str, d: int, model: str) -> dict[str, n
     `particle_diagnostics`, x, v, C and the clamp count, each with leading axes (runs, STEPS); the
     final F and J (runs, ...)."""
     scheme, grid = make_scheme(scheme_name, kernel), GRIDS[d]
-    step = make_step(scheme, Physics(model), Boundary("none"), grid)
+    material = FixedCorotated() if model == "elastic" else None
+    simulation = Model(scheme, grid, material, walls=Boundary("none"))
+    step = simulation.step_function()
     particles = scheme.prepare(spinning_ball(d))
-    start = initial_state(particles, scheme, grid)
+    start = simulation.init(particles)
 
     def run(youngs_modulus):
         params = Params(gravity=jnp.zeros(d), material=MaterialParams(youngs_modulus, 0.3))
@@ -174,7 +178,7 @@ def test_mac_linear_kernel_keeps_angular_momentum_after_a_move(scheme_name, d):
     P2G applies the B_p of G2P's fit, each component's row from its own stencil)."""
     scheme, mac = make_scheme(scheme_name, "linear"), staggered.MACGrid(GRIDS[d])
     particles = scheme.prepare(spinning_ball(d))
-    particles = initial_state(particles, scheme, GRIDS[d], Physics("incompressible")).particles
+    particles = Model(scheme, GRIDS[d], dynamics=Incompressible()).init(particles).particles
 
     def moved_round_trip(p):
         first = staggered.p2g(scheme, p, mac)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_cli import SMALL, random_init, sets
 
-from jaxapic.cli import main
+from jaxapic.app.cli import main
 
 
 def _bad_init(path, kind):

@@ -15,9 +15,9 @@ import pytest
 
 import jaxapic
 from jaxapic import Grid, make_particles, make_scheme, particle_diagnostics
-from jaxapic.cli import main
-from jaxapic.config import load_config
-from jaxapic.io import write_initial_state
+from jaxapic.app.cli import main
+from jaxapic.app.config import load_config
+from jaxapic.app.runfiles import write_initial_state
 
 SETTINGS = ["grid.shape=[16,16]", "grid.dx=0.0625", "time.steps=7", "time.save_every=3"]
 
@@ -200,7 +200,7 @@ def test_dimension_mismatch_between_grid_and_particles(tmp_path, capsys):
 
 
 def test_crash_while_writing_leaves_no_file(tmp_path, monkeypatch):
-    import jaxapic.io as io
+    import jaxapic.app.runfiles as io
 
     def explode(*args, **kwargs):
         raise RuntimeError("disk full")
@@ -212,7 +212,7 @@ def test_crash_while_writing_leaves_no_file(tmp_path, monkeypatch):
 
 
 def test_initial_state_file_round_trip(tmp_path):
-    from jaxapic.io import read_initial_state
+    from jaxapic.app.runfiles import read_initial_state
 
     rng = np.random.default_rng(0)
     p = make_particles(rng.uniform(size=(5, 3)), rng.normal(size=(5, 3)), mass=2.0, volume=0.5)

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from jaxapic import config as config_module
-from jaxapic.config import describe, load_config, parse_config, to_toml
-from jaxapic.options import ConfigError
+from jaxapic.app import config as config_module
+from jaxapic.app.config import describe, load_config, parse_config, to_toml
+from jaxapic.app.options import ConfigError
 
 CONFIGS = sorted(Path("configs").glob("*.toml"))
 

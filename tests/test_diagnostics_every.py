@@ -16,15 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxapic.loop as simulate_module
 from jaxapic import Grid, make_particles, make_scheme
-from jaxapic import simulate as simulate_module
-from jaxapic.config import load_config
-from jaxapic.experiment import build
+from jaxapic.app.build import build
+from jaxapic.app.config import load_config
+from jaxapic.app.plotting import record_axis
+from jaxapic.loop import NonFiniteError, RunCollector, record_steps, run_segments, simulate, solve
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
 from jaxapic.physics.fluid import PressureStats
-from jaxapic.plotting import record_axis
-from jaxapic.simulate import NonFiniteError, RunCollector, record_steps, run_segments, simulate, solve
-from jaxapic.step import Params, Physics, initial_state
+from jaxapic.state import Params
 
 STEPS, SAVE_EVERY, EVERY = 14, 6, 3  # segments 6, 6, 2: the last solver step is shorter than k
 
@@ -53,8 +54,8 @@ def disks():
         "scene.radius=0.15", "scene.velocity=[-3.0,0.0]", "physics.model=none", "physics.gravity=[0,-9.8]",
         "time.dt=0.004"])
     exp = build(config)
-    return {k: simulate(exp.scheme, exp.physics, exp.boundary, exp.grid, exp.particles, exp.params, exp.dt,
-                        STEPS, SAVE_EVERY, diagnostics_every=k) for k in (1, EVERY)}
+    return {k: simulate(exp.model, exp.particles, exp.params, exp.dt, STEPS, SAVE_EVERY, diagnostics_every=k)
+            for k in (1, EVERY)}
 
 
 def test_records_equal_the_every_step_run_bit_for_bit(disks):
@@ -88,7 +89,7 @@ GRID = Grid((6, 6), 0.2)
 V0 = np.full((4, 2), 0.25)
 
 
-def scripted_make_step(scheme, physics, boundary, grid):
+def scripted_step_function(model, particle_axis=None):
     def step(state, params, dt):
         n = state.step + 1
         nan_at, fail_at = params.gravity[0], params.gravity[1]
@@ -111,17 +112,18 @@ def scripted():
     scheme = make_scheme("pic", "quadratic")
     x = np.array([[0.4, 0.4], [0.6, 0.5], [0.5, 0.7], [0.7, 0.6]])
     particles = scheme.prepare(make_particles(x, V0, mass=np.ones(4), volume=np.ones(4)))
-    state = initial_state(particles, scheme, GRID, Physics("none"))
+    model = Model(scheme, GRID, walls=Boundary("none"))
+    state = model.init(particles)
     state = dataclasses.replace(state, pressure=PressureStats.zero(jnp.float64))
     simulate_module._advance.clear_cache()
 
     def run(nan_at, fail_at, check_finite=False):
         collect = RunCollector()
         with pytest.MonkeyPatch.context() as patch:
-            patch.setattr(simulate_module, "make_step", scripted_make_step)
-            last = run_segments(scheme, Physics("none"), Boundary("none"), GRID, state,
-                                Params(gravity=jnp.asarray([nan_at, fail_at], jnp.float64)), 0.01, 10, 8,
-                                check_finite=check_finite, on_segment=collect, diagnostics_every=4)
+            patch.setattr(Model, "step_function", scripted_step_function)
+            last = run_segments(model, state, Params(gravity=jnp.asarray([nan_at, fail_at], jnp.float64)),
+                                0.01, 10, 8, check_finite=check_finite, on_segment=collect,
+                                diagnostics_every=4)
         return collect.run(last, 0.01, 10, 8)
 
     yield run
@@ -163,11 +165,12 @@ def final_energy_gradient(every: int, adjoint) -> float:
     scheme = make_scheme("pic", "linear")
     x = np.array([[0.4, 0.4], [0.6, 0.5], [0.5, 0.7], [0.7, 0.6]])
     particles = scheme.prepare(make_particles(x, V0, mass=np.ones(4), volume=np.ones(4)))
-    state = initial_state(particles, scheme, GRID, Physics("none"))
+    model = Model(scheme, GRID, walls=Boundary("none"))
+    state = model.init(particles)
     params = Params(gravity=jnp.asarray([0.0, -9.8]))
 
     def energy(dt):
-        return solve(state, params, dt, scheme, Physics("none"), Boundary("none"), GRID, 3,
+        return solve(state, params, dt, model, 3,
                      final=lambda s: 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v ** 2, -1)),
                      save=lambda s: s.time, diagnostics_every=every, adjoint=adjoint)[0]
 

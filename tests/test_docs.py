@@ -198,7 +198,7 @@ def test_readme_links_and_images_exist():
 def test_config_table_is_generated_from_describe():
     """docs/config.md's key table is `jaxapic config --describe`, as generated (python
     docs/gen_config_table.py rewrites it)."""
-    from jaxapic.config import describe
+    from jaxapic.app.config import describe
 
     gen = _load_generator()
     table, expected = gen.table_in((ROOT / "docs" / "config.md").read_text()), describe()

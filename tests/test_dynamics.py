@@ -14,15 +14,16 @@ import numpy as np
 import pytest
 
 from jaxapic import SCHEMES, Grid, make_particles, make_scheme, sample_ball
-from jaxapic.cli import main
-from jaxapic.config import load_config
+from jaxapic.app.build import build
+from jaxapic.app.cli import main
+from jaxapic.app.config import load_config
 from jaxapic.diagnostics import momentum_scales, total_energy
-from jaxapic.experiment import build
+from jaxapic.loop import solve
+from jaxapic.materials import FixedCorotated, MaterialParams, WeaklyCompressibleFluid, lame_parameters
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import MaterialParams, lame_parameters
 from jaxapic.schemes import SchemeParams
-from jaxapic.simulate import observe, solve
-from jaxapic.step import Params, Physics, initial_state, make_step
+from jaxapic.state import Params
 
 PARAMS = MaterialParams(jnp.asarray(1000.0), jnp.asarray(0.3), jnp.asarray(400.0))
 
@@ -65,8 +66,8 @@ def bar_tip(scheme: str) -> tuple[np.ndarray, np.ndarray]:
     x0 = np.asarray(exp.particles.x)
     tip = np.nonzero(x0[:, 0] > x0[:, 0].max() - 0.5 * exp.grid.dx)[0]
     steps = exp.config.time.steps
-    run = jax.jit(lambda state: solve(state, exp.params, exp.dt, exp.scheme, exp.physics, exp.boundary,
-                                      exp.grid, steps, save=lambda s: jnp.mean(s.particles.x[tip, 0]))[1])
+    run = jax.jit(lambda state: solve(state, exp.params, exp.dt, exp.model, steps,
+                                      save=lambda s: jnp.mean(s.particles.x[tip, 0]))[1])
     return np.arange(1, steps + 1) * exp.dt, np.asarray(run(exp.initial_state()))
 
 
@@ -147,16 +148,16 @@ def free_run(scheme_name: str, kernel: str, d: int) -> dict[str, np.ndarray]:
     (2, FREE_STEPS + 1, ...): row 0 without gravity, row 1 with FREE_GRAVITY; also "t", "g", "M"
     and "scale" = sum_p m_p |v_p| + M |g| t_end."""
     grid, particles, dt = free_body(d)
-    scheme, physics = make_scheme(scheme_name, kernel), Physics("elastic")
-    particles = scheme.prepare(particles)
+    model = Model(make_scheme(scheme_name, kernel), grid, FixedCorotated(), walls=Boundary("none"))
+    particles = model.prepare(particles)
     gravity = np.stack([np.zeros(d), FREE_GRAVITY[d]])
     material = MaterialParams(*(jnp.full(2, value) for value in (1000.0, 0.3, 400.0)))
     params = Params(jnp.asarray(gravity), material, SchemeParams(jnp.full(2, 0.97)))
-    state = initial_state(particles, scheme, grid, physics)
+    state = model.init(particles)
 
     def run(params):
-        first = observe(state, params, dt, grid, scheme, physics)
-        rest = solve(state, params, dt, scheme, physics, Boundary("none"), grid, FREE_STEPS)[1]
+        first = model.observe(state, params, dt)
+        rest = solve(state, params, dt, model, FREE_STEPS)[1]
         return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
     diagnostics = jax.tree.map(np.asarray, jax.jit(jax.vmap(run))(params))
@@ -293,9 +294,9 @@ def test_mpm88_float32_agrees_with_float64():
 
 def test_new_parameter_values_do_not_recompile():
     exp = experiment("colliding_disks", *SMALL_DISKS)
-    step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+    step = exp.model.step_function()
     traced = jax.jit(eqx.debug.assert_max_traces(step, max_traces=1))
-    state = initial_state(exp.particles, exp.scheme, exp.grid)
+    state = exp.model.init(exp.particles)
     for E, dt, g in ((1e3, 1e-4, 0.0), (2e3, 2e-4, -9.8), (5e2, 5e-5, 1.0)):
         params = eqx.tree_at(lambda p: (p.material.youngs_modulus, p.gravity), exp.params,
                              (jnp.asarray(E), jnp.asarray([0.0, g])))
@@ -421,19 +422,21 @@ def test_mpm88_config_reproduces_the_published_algorithm():
 
 def test_cfl_guard_uses_the_fastest_wave():
     """The lightest particles carry the fastest wave: dt = "auto" and the guard use min density."""
-    from jaxapic.physics.stability import resolve_dt
+    from jaxapic.app.build import resolve_dt
 
     p = make_particles(np.zeros((2, 2)), mass=np.array([1.0, 1000.0]), volume=1.0)
-    dt = resolve_dt("auto", 0.4, False, "fluid_wc", PARAMS, p, 0.01)
+    model = Model(make_scheme("apic", "quadratic"), Grid((8, 8), 0.01), WeaklyCompressibleFluid())
+    params = Params(jnp.zeros(2), PARAMS)
+    dt = resolve_dt("auto", 0.4, False, model, params, p)
     assert dt == pytest.approx(0.4 * 0.01 / np.sqrt(400.0 / 1.0))
     with pytest.raises(ValueError, match="CFL number"):
-        resolve_dt(2 * 0.01 / 20.0, 0.4, False, "fluid_wc", PARAMS, p, 0.01)
+        resolve_dt(2 * 0.01 / 20.0, 0.4, False, model, params, p)
 
 
 def test_clamped_particles_stay_valid_initial_states():
     """After clamping, every particle still passes the initial-state check (no stencil node
     outside the grid through rounding), on a grid with an awkward origin and spacing."""
-    from jaxapic.scenes import check_initial_state
+    from jaxapic.app.scenes import check_initial_state
 
     exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "grid.shape=[32,32]",
                      "grid.dx=0.07", "grid.origin=[-1.3,-1.3]", "scene.lo=[-0.5,-0.5]", "scene.hi=[0.2,0.2]",

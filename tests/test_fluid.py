@@ -13,18 +13,14 @@ from hypothesis import strategies as st
 
 import jaxapic
 from jaxapic import mac
-from jaxapic.cli import main
-from jaxapic.config import load_config, to_toml
-from jaxapic.experiment import build
-from jaxapic.gradients import (
-    central_differences,
-    gradient,
-    initial_values,
-    objective_function,
-    relative_error,
-)
+from jaxapic.app.build import build
+from jaxapic.app.cli import main
+from jaxapic.app.config import load_config, to_toml
+from jaxapic.app.grad import gradient, initial_values, objective_function
+from jaxapic.dynamics import Incompressible
+from jaxapic.gradients import central_differences, relative_error
+from jaxapic.model import Model
 from jaxapic.physics import fluid
-from jaxapic.step import Physics, initial_state, make_step
 
 MAC = {2: mac.MACGrid(jaxapic.Grid((14, 12), 0.1, (-0.3, 0.2))),
        3: mac.MACGrid(jaxapic.Grid((9, 8, 10), 0.1, (0.1, -0.2, 0.0)))}
@@ -159,18 +155,18 @@ def test_extrapolation_fills_air_faces_layer_by_layer():
 
 
 def test_pressure_tolerance_has_one_default_for_library_and_configs():
-    """`Physics()` leaves the tolerance to the precision and configs resolve it with the same
+    """`Incompressible()` leaves the tolerance to the precision and configs resolve it with the same
     function: 1e-8 in float64, 1e-5 in float32 (literal numbers, as docs/guide.md and config.py say)."""
-    assert Physics("incompressible").pressure_tolerance is None
+    assert Incompressible().pressure_tolerance is None
     assert fluid.pressure_tolerance(None, jnp.float64) == 1e-8
     assert fluid.pressure_tolerance(None, "float32") == 1e-5
     assert fluid.pressure_tolerance(3e-7, jnp.float32) == 3e-7
     for precision, expected in (("float64", 1e-8), ("float32", 1e-5)):
         exp = experiment("hydrostatic_tank", f"precision={precision}")
-        assert exp.physics.pressure_tolerance == expected
-        assert fluid.pressure_tolerance(Physics("incompressible").pressure_tolerance, precision) == expected
+        assert exp.model.dynamics.pressure_tolerance == expected
+        assert fluid.pressure_tolerance(Incompressible().pressure_tolerance, precision) == expected
     given = experiment("hydrostatic_tank", "physics.pressure_tolerance=1e-9")
-    assert given.physics.pressure_tolerance == 1e-9
+    assert given.model.dynamics.pressure_tolerance == 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +225,7 @@ def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it(
     for kind in ("slip", "sticky"):
         e = experiment("taylor_green_vortex", "scheme.name=pic", "grid.shape=[17,17]", "grid.dx=0.0625",
                        f"boundary.kind={kind}", "scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]")
-        step = make_step(e.scheme, e.physics, e.boundary, e.grid)
+        step = e.model.step_function()
         state = jax.jit(lambda s, e=e, step=step: step(s, e.params, 1e-6))(e.initial_state())
         v0, v = np.asarray(e.particles.v), np.asarray(state.particles.v)
         near = np.isclose(np.asarray(e.particles.x)[:, 1], 0.125 + 0.25 * 0.0625) & (np.abs(v0[:, 0]) > 0.5)
@@ -247,6 +243,7 @@ def test_a_pressure_solve_that_does_not_converge_stops_the_run(tmp_path, capsys)
     err = capsys.readouterr().err
     assert code == 1
     assert "step 1 " in err and "the pressure solve did not converge" in err and "after 3 iterations" in err
+    assert "see physics.pressure_tolerance and physics.pressure_max_iterations" in err  # the config's keys
     assert not (tmp_path / "r.h5").exists()
 
 
@@ -263,7 +260,7 @@ def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     round-off relative to g t: measured 0.4e-10 (pic, rpic) to 1.2e-10 (flip). Without the
     extrapolation into air (surface stencils reading faces between two air cells, which keep their
     P2G value plus dt g) it was 5e-4 (pic, rpic, apic), 2.9e-3 (pic_flip), 5.9e-3 (flip). The step is
-    built from the library's `Physics` defaults: its pressure tolerance must be float64's 1e-8."""
+    built from the library's `Incompressible` defaults: its pressure tolerance must be float64's 1e-8."""
     exps = [experiment("hydrostatic_tank", f"scheme.name={name}", *SMALL_TANK_AT_REST)
             for name in FLUID_SCHEMES]
     steps = 60
@@ -271,9 +268,9 @@ def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     def run_all():
         speeds, residuals = [], []
         for e in exps:
-            physics = Physics("incompressible")
-            step = make_step(e.scheme, physics, e.boundary, e.grid)
-            state = initial_state(e.particles, e.scheme, e.grid, physics)
+            model = Model(e.scheme, e.grid, dynamics=Incompressible(), walls=e.model.walls)
+            step = model.step_function()
+            state = model.init(e.particles)
             state = jax.lax.fori_loop(0, steps, lambda i, s, e=e, step=step: step(s, e.params, e.dt), state)
             speeds.append(jnp.max(jnp.linalg.norm(state.particles.v, axis=-1)) / (9.8 * state.time))
             residuals.append(state.pressure.residual)
@@ -377,7 +374,7 @@ def test_incompressible_state_carries_the_solver_stats_and_runs_are_deterministi
             "--set", "time.steps=20", "--set", "time.save_every=10", "--quiet"]
     out = tmp_path / "a.h5"
     assert main([*args, "--out", str(out)]) == 0
-    run = jaxapic.io.read_run(out)
+    run = jaxapic.app.runfiles.read_run(out)
     d = run["diagnostics"]
     assert np.all(d["pressure_converged"][1:] == 1) and np.all(d["pressure_iterations"][1:] > 0)
     assert np.all(d["pressure_residual"][1:] <= 1e-8)

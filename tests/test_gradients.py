@@ -15,14 +15,15 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxapic import SCHEMES, Grid, make_particles, make_scheme
-from jaxapic.cli import main
-from jaxapic.config import load_config
-from jaxapic.experiment import build
-from jaxapic.gradients import gradient, initial_values, objective_function, run_objective
-from jaxapic.options import ConfigError
+from jaxapic.app.build import build
+from jaxapic.app.cli import main
+from jaxapic.app.config import load_config
+from jaxapic.app.grad import experiment_objective, gradient, initial_values, objective_function
+from jaxapic.app.options import ConfigError
+from jaxapic.materials import MATERIALS, FixedCorotated, MaterialParams, WeaklyCompressibleFluid
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import MaterialParams
-from jaxapic.step import Params, Physics, initial_state, make_step
+from jaxapic.state import Params
 
 TINY = {2: Grid((8, 8), 0.125), 3: Grid((7, 7, 7), 1 / 7)}
 
@@ -50,8 +51,9 @@ def test_check_grads_of_a_step(name, d):
     p = scheme.prepare(tiny_particles(d))
     params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
                     material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3)))
-    step = make_step(scheme, Physics("elastic"), Boundary("slip", 2), grid)
-    state = initial_state(p, scheme, grid)
+    model = Model(scheme, grid, FixedCorotated(), walls=Boundary("slip", 2))
+    step = model.step_function()
+    state = model.init(p)
 
     def one_step(x, v, C, F, E, dt):
         q = scheme.prepare(eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F), p, (x, v, C, F)))
@@ -107,7 +109,7 @@ def test_checkpointing_and_forward_mode_give_the_same_gradient():
 def test_gradient_with_respect_to_the_initial_particles():
     """run_objective differentiates by every particle field; check one direction of x, v, C and F."""
     exp = disks("time.steps=20")
-    f = jax.jit(run_objective(exp, "final_kinetic_energy"))
+    f = jax.jit(experiment_objective(exp, "final_kinetic_energy"))
     p = exp.particles
     g = jax.grad(f)(p, exp.params, exp.dt)
     rng = np.random.default_rng(0)
@@ -133,7 +135,7 @@ def test_objectives_are_the_numbers_of_the_output_file(tmp_path):
     cases = [("final_kinetic_energy", ke, None), ("final_angular_momentum", L, None),
              ("final_center_of_mass", com, 1)]
     for objective, want, component in cases:
-        got = jax.jit(run_objective(exp, objective, component))(exp.particles, exp.params, exp.dt)
+        got = jax.jit(experiment_objective(exp, objective, component))(exp.particles, exp.params, exp.dt)
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=objective)
 
 
@@ -195,12 +197,14 @@ def test_gradients_at_rest_are_finite(model, material, boundary, stretch, d, nam
     p = eqx.tree_at(lambda q: (q.x, q.v, q.C, q.F, q.J), p,
                     (jnp.clip(p.x, 0.4, 0.6).at[:, 1].set(0.3), jnp.zeros_like(p.v), jnp.zeros_like(p.C),
                      F, jnp.full(p.J.shape, stretch ** d)))
-    step = make_step(scheme, Physics(model, material), Boundary(boundary, 3), grid)
+    constitutive = WeaklyCompressibleFluid() if model == "fluid_wc" else MATERIALS[material]()
+    stages = Model(scheme, grid, constitutive, walls=Boundary(boundary, 3))
+    step = stages.step_function()
     params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
                     material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3), jnp.asarray(40.0)))
 
     def loss(particles, params):
-        s = initial_state(particles, scheme, grid)
+        s = stages.init(particles)
         s = jax.lax.fori_loop(0, 10, lambda _, s: step(s, params, 1e-3), s)
         return jnp.sum(s.particles.x ** 2) + jnp.sum(s.particles.v ** 2) + jnp.sum(s.particles.F)
 
@@ -250,7 +254,7 @@ def test_gradient_noise_runs(tmp_path):
 def test_a_non_finite_gradient_is_reported_with_where_it_arose():
     """sqrt of a quantity that is exactly 0 has an infinite derivative; times a zero tangent that is
     NaN. The error names the objective's key and a source line, it is not zeroed."""
-    from jaxapic.simulate import NonFiniteError
+    from jaxapic.loop import NonFiniteError
 
     exp = disks("time.steps=1")
 

@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxapic.physics.materials import (
+from jaxapic.materials import MATERIALS as REGISTERED
+from jaxapic.materials import (
     FixedCorotated,
     MaterialParams,
     NeoHookean,
@@ -207,8 +208,7 @@ def test_neo_hookean_piola_matches_closed_form(d):
 
 # --- every material: stress-free at rest, Kirchhoff stress tau = P F^T, fluid_wc's tau -------------
 
-MATERIALS = {"fixed_corotated": FixedCorotated(), "neo_hookean": NeoHookean(),
-             "fluid_wc": WeaklyCompressibleFluid()}
+MATERIALS = {name: material() for name, material in REGISTERED.items()}  # every registered one
 MODERATE = MaterialParams(jnp.asarray(1000.0), jnp.asarray(0.3), jnp.asarray(400.0))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from PIL import Image
 
-from jaxapic.cli import main
+from jaxapic.app.cli import main
 
 SETS = ["grid.shape=[32,32]", "grid.dx=0.03125", "time.steps=20", "time.save_every=5"]
 

@@ -34,10 +34,11 @@ from jaxtyping import Array, Float
 
 import jaxapic
 from jaxapic.grid import GridState
+from jaxapic.materials import MATERIALS, MaterialParams, NeoHookean
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import MaterialParams
 from jaxapic.schemes.base import SchemeParams
-from jaxapic.step import Params, Physics, initial_state, make_step
+from jaxapic.state import Params
 
 # --- the numpy reference ---------------------------------------------------------------------------
 
@@ -176,16 +177,16 @@ def deformed_body(d: int) -> jaxapic.Particles:
 
 
 def run_jaxapic(scheme_name: str, kernel: str, material: str, particles: jaxapic.Particles):
-    """x, v, C, F after STEPS[d] steps of jaxapic's make_step (no walls, no gravity), one jit."""
+    """x, v, C, F after STEPS[d] steps of jaxapic's step (no walls, no gravity), one jit."""
     d = particles.x.shape[1]
     grid, scheme = ELASTIC_GRIDS[d], jaxapic.make_scheme(scheme_name, jaxapic.get_kernel(kernel))
-    physics = Physics("elastic", material)
-    step = make_step(scheme, physics, Boundary("none"), grid)
+    model = Model(scheme, grid, MATERIALS[material](), walls=Boundary("none"))
+    step = model.step_function()
     params = Params(jnp.zeros(d), MaterialParams(jnp.asarray(YOUNGS_MODULUS), jnp.asarray(POISSON_RATIO)))
 
     @jax.jit
     def run(particles):
-        state = initial_state(scheme.prepare(particles), scheme, grid, physics)
+        state = model.init(scheme.prepare(particles))
         state = jax.lax.fori_loop(0, STEPS[d], lambda _, s: step(s, params, DT[d]), state)
         return state.particles, state.out_of_domain
 
@@ -277,8 +278,8 @@ def test_pic_flip_free_fall_follows_the_integrated_trajectory():
     dt, steps, g, v0 = 2e-3, 40, np.array([0.0, -9.8]), np.array([0.3, -1.0])
     grid = ELASTIC_GRIDS[2]
     scheme = jaxapic.make_scheme("pic_flip", jaxapic.get_kernel("quadratic"))
-    physics = Physics("elastic", "neo_hookean")
-    step = make_step(scheme, physics, Boundary("none"), grid)
+    model = Model(scheme, grid, NeoHookean(), walls=Boundary("none"))
+    step = model.step_function()
     params = Params(jnp.asarray(g), MaterialParams(jnp.asarray(YOUNGS_MODULUS), jnp.asarray(POISSON_RATIO)),
                     SchemeParams(0.7))
     lattice = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 8), np.linspace(0.1, 0.25, 6), indexing="ij"), -1)
@@ -291,7 +292,7 @@ def test_pic_flip_free_fall_follows_the_integrated_trajectory():
             state = step(state, params, dt)
             return state, (state.particles.x, state.particles.v, state.out_of_domain)
 
-        return jax.lax.scan(advance, initial_state(particles, scheme, grid, physics), length=steps)[1]
+        return jax.lax.scan(advance, model.init(particles), length=steps)[1]
 
     x, v, out = (np.asarray(a) for a in trajectory(block))
     n = np.arange(1, steps + 1)[:, None, None]

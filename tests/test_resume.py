@@ -10,8 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxapic.cli import main
-from jaxapic.io import IncompleteRunError, read_group, read_run
+from jaxapic.app.cli import main
+from jaxapic.app.runfiles import IncompleteRunError, read_group, read_run
 
 CONFIG = "configs/colliding_disks.toml"
 
@@ -19,8 +19,8 @@ CONFIG = "configs/colliding_disks.toml"
 # after the checkpoint commit, or after the frame's rows were appended but before its checkpoint.
 KILLER = """
 import os, signal, sys
-import jaxapic.io as io
-from jaxapic.cli import main
+import jaxapic.app.runfiles as io
+from jaxapic.app.cli import main
 where, k = sys.argv[1], int(sys.argv[2])
 calls = {"append": 0, "checkpoint": 0}
 def patch(name):

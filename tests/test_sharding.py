@@ -1,4 +1,4 @@
-"""Particle sharding of a single run (``step.shard_particles``): with two host devices each device
+"""Particle sharding of a single run (``Model.sharded_step``): with two host devices each device
 scatters its half of the particles into its own grid copy and the copies are summed; the
 trajectory equals the one-device step to round-off (float64). Checked in a subprocess, since the
 host device count is fixed when JAX starts."""
@@ -16,9 +16,8 @@ import pytest
 CHILD = r"""
 import json, jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
-from jaxapic.config import load_config
-from jaxapic.experiment import build
-from jaxapic.step import make_step, shard_particles
+from jaxapic.app.config import load_config
+from jaxapic.app.build import build
 CASES = {
     "mls_mpm fluid": ("mpm88", ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.count=256",
                                  "scene.particle_volume=0.0009765625", "time.dt=0.0016"]),
@@ -34,8 +33,7 @@ for name, (config, over) in CASES.items():
     state = exp.initial_state()
     if state.particles.num % 2:
         raise SystemExit(f"{name}: odd particle count {state.particles.num}")
-    make = lambda axis=None: make_step(exp.scheme, exp.physics, exp.boundary, exp.grid, axis)
-    steps = {"one": make(), "two": shard_particles(make, jax.devices()[:2], state)}
+    steps = {"one": exp.model.step_function(), "two": exp.model.sharded_step(jax.devices()[:2], state)}
     runs = {}
     for key, step in steps.items():
         def body(s, _):
@@ -98,11 +96,14 @@ def test_a_run_with_devices_2_splits_its_particles_and_matches_one_device(sharde
 def test_particle_devices(monkeypatch, requested, available, particles, cores, model, expected):
     from types import SimpleNamespace
 
-    import jaxapic.experiment as experiment
+    import jaxapic.app.build as experiment
+    from jaxapic.dynamics import Collocated, Incompressible
 
     monkeypatch.setattr(experiment.jax, "device_count", lambda: available)
     monkeypatch.setattr(experiment.os, "cpu_count", lambda: cores)
-    fake = SimpleNamespace(physics=SimpleNamespace(model=model), config=SimpleNamespace(devices=requested),
+    dynamics = Incompressible() if model == "incompressible" else Collocated()
+    fake = SimpleNamespace(model=SimpleNamespace(dynamics=dynamics),
+                           config=SimpleNamespace(devices=requested),
                            particles=SimpleNamespace(num=particles))
     assert experiment.Experiment.particle_devices.fget(fake) == expected
 
@@ -110,7 +111,7 @@ def test_particle_devices(monkeypatch, requested, available, particles, cores, m
 def test_the_program_starts_the_host_devices_a_run_asks_for(monkeypatch):
     """`main()` as the program sets jax_num_cpu_devices from the config before JAX starts; called
     with arguments (a library caller, these tests) it leaves the process alone."""
-    import jaxapic.cli as cli
+    import jaxapic.app.cli as cli
     import jaxapic.xla_setup as xla_setup
 
     calls = []

@@ -10,13 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxapic.loop as simulate_module
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_diagnostics, sample_ball
-from jaxapic import simulate as simulate_module
+from jaxapic.app.build import resolve_dt
+from jaxapic.loop import NonFiniteError, frame_steps, segment_lengths, simulate, simulate_round_trips
+from jaxapic.materials import FixedCorotated, MaterialParams, WeaklyCompressibleFluid
+from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
-from jaxapic.physics.materials import MaterialParams
-from jaxapic.physics.stability import resolve_dt
-from jaxapic.simulate import NonFiniteError, frame_steps, segment_lengths, simulate, simulate_round_trips
-from jaxapic.step import Params, Physics, initial_state
+from jaxapic.state import Params
 
 GRID = Grid((16, 16), 1 / 16)
 
@@ -79,8 +80,8 @@ def test_new_flip_ratio_does_not_recompile(monkeypatch):
         trip(p, SchemeParams(flip_ratio=jnp.asarray(ratio)))
     assert eqx.debug.get_num_traces(counted) == 1
     traces = []
-    real_make_step = simulate_module.make_step
-    monkeypatch.setattr(simulate_module, "make_step", lambda *a: (traces.append(1), real_make_step(*a))[1])
+    real_step_function = Model.step_function
+    monkeypatch.setattr(Model, "step_function", lambda *a: (traces.append(1), real_step_function(*a))[1])
     simulate_module._advance.clear_cache()
     runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a)))
             for a in (0.1, 0.9, 0.3)]
@@ -97,32 +98,33 @@ def test_nan_stops_the_run_at_the_end_of_its_frame_interval(monkeypatch):
     lengths = []
     real_advance = simulate_module._advance
     monkeypatch.setattr(simulate_module, "_advance",
-                        lambda *a: (lengths.append(int(a[7])), real_advance(*a))[1])  # a[7]: the length
+                        lambda *a: (lengths.append(int(a[4])), real_advance(*a))[1])  # a[4]: the length
     with pytest.raises(NonFiniteError, match=r"step (\d+) .*not finite") as err:
-        simulate(scheme, Physics("elastic"), Boundary("none"), GRID, p, params, 0.05, 5000, save_every=4)
+        simulate(Model(scheme, GRID, FixedCorotated(), walls=Boundary("none")), p, params, 0.05, 5000,
+                 save_every=4)
     failed_at = int(re.search(r"step (\d+)", str(err.value)).group(1))
     assert 0 < failed_at <= sum(lengths) < 5000
     assert failed_at > sum(lengths[:-1])  # inside the last segment run
 
 
-@pytest.mark.parametrize("model, wave_speed", [
+@pytest.mark.parametrize("physics_model, wave_speed", [
     # E = 1e4, nu = 0.3: mu = E / 2.6, lambda = 0.3 E / (1.3 x 0.4); c = sqrt((lambda + 2 mu) / rho), rho = 2
     ("elastic", np.sqrt((1e4 * 0.3 / (1.3 * 0.4) + 2 * 1e4 / 2.6) / 2.0)),
     ("fluid_wc", np.sqrt(400.0 / 2.0)),  # K = 400: c = sqrt(K / rho)
 ])
-def test_cfl_diagnostic_includes_the_wave_speed(model, wave_speed):
+def test_cfl_diagnostic_includes_the_wave_speed(physics_model, wave_speed):
     """The ``cfl`` diagnostic is (c + max |v|) dt / dx with the material's wave speed c, by hand, and
     the same number the dt guard uses: dt = "auto" with time.cfl = 0.4 records exactly 0.4."""
     scheme = make_scheme("apic", "quadratic")
     p = disk(scheme)
     p = eqx.tree_at(lambda q: q.mass, p, 2.0 * p.volume)
     params = Params(gravity=jnp.zeros(2), material=MaterialParams(jnp.asarray(1e4), jnp.asarray(0.3)))
-    physics = Physics(model)
-    state = initial_state(p, scheme, GRID, physics)
+    material = {"elastic": FixedCorotated(), "fluid_wc": WeaklyCompressibleFluid()}[physics_model]
+    model = Model(scheme, GRID, material)
+    state = model.init(p)
     max_speed = np.max(np.linalg.norm(np.asarray(p.v), axis=-1))
     dt = 1e-4
-    cfl = simulate_module.observe(state, params, dt, GRID, scheme, physics)["cfl"]
+    cfl = model.observe(state, params, dt)["cfl"]
     np.testing.assert_allclose(cfl, (wave_speed + max_speed) * dt / GRID.dx, rtol=1e-13)
-    auto = resolve_dt("auto", 0.4, False, model, params.material, p, GRID.dx)
-    np.testing.assert_allclose(simulate_module.observe(state, params, auto, GRID, scheme, physics)["cfl"],
-                               0.4, rtol=1e-14)
+    auto = resolve_dt("auto", 0.4, False, model, params, p)
+    np.testing.assert_allclose(model.observe(state, params, auto)["cfl"], 0.4, rtol=1e-14)

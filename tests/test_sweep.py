@@ -11,10 +11,10 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxapic.cli import main
-from jaxapic.config import load_config
-from jaxapic.experiment import build
-from jaxapic.sweep import split_values
+from jaxapic.app.build import build
+from jaxapic.app.cli import main
+from jaxapic.app.config import load_config
+from jaxapic.app.sweep import split_values
 
 # diagnostics every 5 steps: batches and single runs record the same steps
 SMALL = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
@@ -82,19 +82,20 @@ def test_traced_sweep_compiles_once_and_equals_runs_one_by_one(tmp_path, monkeyp
     """Three Young's moduli are one batch: the step is traced once (the jit cache cleared first, so a
     compile by an earlier test cannot pass as 0 traces), and each run equals the same run done
     alone, to round-off."""
-    import jaxapic.simulate as simulate_module
-    from jaxapic.sweep import run_sweep
 
+    import jaxapic.loop as simulate_module
+    from jaxapic.app.sweep import run_sweep
+    from jaxapic.model import Model
     traces = []
-    real = simulate_module.make_step
-    monkeypatch.setattr(simulate_module, "make_step", lambda *a: (traces.append(a), real(*a))[1])
+    real = Model.step_function
+    monkeypatch.setattr(Model, "step_function", lambda *a: (traces.append(a), real(*a))[1])
     simulate_module._advance.clear_cache()
     settings = [*SMALL[:-2], "time.steps=45", "time.save_every=15"]
     values = ["500", "800", "1000"]
     rows = run_sweep("configs/colliding_disks.toml", settings, ["physics.youngs_modulus=" + ",".join(values)],
                      tmp_path / "sweep", log=lambda *_: None)
     assert len(traces) == 1 and len(rows) == 3
-    monkeypatch.setattr(simulate_module, "make_step", real)
+    monkeypatch.setattr(Model, "step_function", real)
     for i, E in enumerate(values):
         config = load_config("configs/colliding_disks.toml", [*settings, f"physics.youngs_modulus={E}"])
         alone = build(config).run()

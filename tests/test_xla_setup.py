@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import pytest
 
 from jaxapic import xla_setup
-from jaxapic.options import ConfigError
 from jaxapic.xla_setup import (
     FTZ_ATOMICS_OPTION,
     OPT_OUT_VARIABLE,
     GpuAtomicsFixError,
+    OptOutError,
     decide_xla_flags,
     with_ftz_atomics,
     without_ftz_atomics,
@@ -59,7 +59,7 @@ def test_opt_out_off_values_apply_the_flag(value):
 
 
 def test_bad_opt_out_value_names_the_variable_and_the_allowed_values():
-    with pytest.raises(ConfigError, match=rf"{OPT_OUT_VARIABLE}='maybe': expected one of .*'1'"):
+    with pytest.raises(OptOutError, match=rf"{OPT_OUT_VARIABLE}='maybe': expected one of .*'1'"):
         decide(opt_out="maybe", plugin=False)  # checked before anything else, CPU-only included
 
 
@@ -171,5 +171,5 @@ def test_cpu_reduction_decision(flags, opt_out, started, expected):
 
 
 def test_cpu_reduction_opt_out_must_be_a_known_value():
-    with pytest.raises(ConfigError, match="JAXAPIC_KEEP_YNN_REDUCTIONS='maybe'"):
+    with pytest.raises(OptOutError, match="JAXAPIC_KEEP_YNN_REDUCTIONS='maybe'"):
         xla_setup.decide_cpu_flags(None, "maybe", ())

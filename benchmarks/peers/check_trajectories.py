@@ -1,7 +1,7 @@
 """Do the peers take the same steps as jaxapic? Max position difference after a float64 run.
 
 Builds the mpm88 experiment the way ``jaxapic run configs/mpm88.toml`` does (``config.load_config``,
-``experiment.build``), runs jaxapic's own loop (``simulate.simulate``) and each peer from the same
+``experiment.build``), runs jaxapic's own loop (``loop.simulate``) and each peer from the same
 particles for the same steps in float64, and prints max |x_peer - x_jaxapic| over particles and axes.
 Round-off level (< 1e-9 after 1000 steps) means the peer computes the same step.
 
@@ -19,9 +19,9 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import Experiment, build  # noqa: E402
-from jaxapic.simulate import simulate  # noqa: E402
+from jaxapic.app.build import Experiment, build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
+from jaxapic.loop import simulate  # noqa: E402
 
 PEERS = ("taichi", "taichi_chunked", "warp")
 """taichi: mpm88's parallel particle loop with atomic adds; taichi_chunked: one particle range and
@@ -64,7 +64,7 @@ def make_peer(name: str, exp: Experiment, dtype=None, **options):
         np.asarray(p.x), np.asarray(p.v), np.asarray(p.C), np.asarray(p.J), np.asarray(p.mass),
         np.asarray(p.volume), shape=exp.grid.shape, dx=exp.grid.dx, origin=exp.grid.origin, dt=exp.dt,
         gravity=tuple(float(g) for g in np.asarray(params.gravity)),
-        bulk_modulus=float(params.material.bulk_modulus), thickness=exp.boundary.thickness, dtype=dtype,
+        bulk_modulus=float(params.material.bulk_modulus), thickness=exp.model.walls.thickness, dtype=dtype,
         **{**defaults, **options})
 
 
@@ -74,7 +74,7 @@ def trajectory_differences(config: str = "configs/mpm88.toml", steps: int = 1000
     items) in `precision`. Each call builds fresh peers (for Taichi: in a runtime of that precision)."""
     exp = build(load_config(config, [f"precision={precision}", *overrides]))
     start = time.perf_counter()
-    run = simulate(exp.scheme, exp.physics, exp.boundary, exp.grid, exp.particles, exp.params, exp.dt, steps,
+    run = simulate(exp.model, exp.particles, exp.params, exp.dt, steps,
                    check_finite=True)
     reference = np.asarray(run.particles.x)
     if log:

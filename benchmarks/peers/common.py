@@ -5,7 +5,7 @@ jaxapic computes each constant in the particles' dtype from Python floats (``jnp
 dtype)``, weakly typed scalars), so the peers take the same values: e.g. the MLS stress factor is
 ``(-dt) * (4 / dx^2)`` with both factors rounded to the dtype first, the quadratic kernel's D_p is
 ``0.25 * dx^2`` (``kernels.Kernel.inertia_1d``), and the clamp interval is
-``inside_bounds(grid) +- 1e-3 dx`` formed in float64 and then rounded (``step.make_step``).
+``inside_bounds(grid) +- 1e-3 dx`` formed in float64 and then rounded (``dynamics.collocated``).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def step_constants(shape, dx: float, dt: float, gravity, bulk_modulus: float, th
     origin64 = np.asarray(origin, np.float64)
     upper = origin64 + (np.asarray(shape) - 1) * dx
     margin = 1e-3 * dx
-    lo = origin64 + QUADRATIC_SHIFT * dx + margin  # kernels.inside_bounds, then step.make_step
+    lo = origin64 + QUADRATIC_SHIFT * dx + margin  # kernels.inside_bounds, then dynamics.collocated
     hi = upper + (1 + QUADRATIC_SHIFT - 2) * dx - margin
     dt_r = real(dt)
     K = real(bulk_modulus)

@@ -1,6 +1,6 @@
 """jaxapic's mpm88 step written for Taichi's CPU backend (the peer of issue 7).
 
-The algorithm is the 88-line MLS-MPM of Hu et al. 2018 as jaxapic runs it (``jaxapic.step.make_step``
+The algorithm is the 88-line MLS-MPM of Hu et al. 2018 as jaxapic runs it (``jaxapic.dynamics.collocated``
 with configs/mpm88.toml), one Taichi kernel per step: a parallel loop clears the grid, then
 
     P2G   per particle: quadratic B-spline stencil from X = (x - origin) / dx, base = floor(X - 0.5);

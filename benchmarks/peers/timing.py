@@ -3,7 +3,7 @@
 For each size (particles, grid nodes per axis) the mpm88 config is scaled: dx = 1 / cells,
 dt = 2e-4 * dx / (1/128) (dt in proportion to dx keeps the CFL number (c + |v|) dt / dx of the 128^2
 config, 0.54; at 256^2 dt = 1e-4), particle_volume = (dx / 2)^2, the same
-falling block [0.2, 0.6]^2 with `particles` particles. jaxapic runs its own loop (``simulate.solve``,
+falling block [0.2, 0.6]^2 with `particles` particles. jaxapic runs its own loop (``loop.solve``,
 with its diagnostics every ``time.diagnostics_every`` steps and the particles split over the
 host's cores, as ``jaxapic run`` does) jit-compiled for `steps`
 steps, its compile timed apart; each peer is built from the same initial particles and warmed up
@@ -37,9 +37,8 @@ jax.config.update("jax_enable_x64", True)  # as `jaxapic run` does: diagnostics 
 
 from benchmarks.cases import loop as benchmarks_loop  # noqa: E402
 from benchmarks.cases import mpm88  # noqa: E402
-from jaxapic.config import load_config  # noqa: E402
-from jaxapic.experiment import Experiment, build  # noqa: E402
-from jaxapic.step import make_step  # noqa: E402
+from jaxapic.app.build import Experiment, build  # noqa: E402
+from jaxapic.app.config import load_config  # noqa: E402
 
 from .check_trajectories import PEERS, make_peer  # noqa: E402
 
@@ -80,7 +79,7 @@ class BareStepRunner(JaxapicRunner):
     name = "jaxapic_step_only"
 
     def __init__(self, exp: Experiment, steps: int):
-        step = make_step(exp.scheme, exp.physics, exp.boundary, exp.grid)
+        step = exp.model.step_function()
 
         def loop(state, params, dt):
             return jax.lax.scan(lambda s, _: (step(s, params, dt), None), state, None, steps)[0]

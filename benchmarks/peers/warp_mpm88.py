@@ -1,6 +1,6 @@
 """jaxapic's mpm88 step written for NVIDIA Warp on the CPU device (the peer of issue 7).
 
-The same algorithm as ``taichi_mpm88`` (Hu et al. 2018, as ``jaxapic.step.make_step`` runs it for
+The same algorithm as ``taichi_mpm88`` (Hu et al. 2018, as ``jaxapic.dynamics.collocated`` runs it for
 configs/mpm88.toml), as three Warp kernels launched per step on device "cpu": P2G over particles with
 ``wp.atomic_add`` into the grid, the grid update over nodes (gravity where m_i > 0, "separate" walls),
 and G2P plus advection and the clamp over particles. The grid is cleared with ``array.zero_()``; the

@@ -11,6 +11,7 @@ that axis), the convention of the mpm88 example (Hu et al. 2018):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import jax.numpy as jnp
 import numpy as np
@@ -18,21 +19,22 @@ from jaxtyping import Array, Float
 
 from ..grid import Grid
 
-BOUNDARY_KINDS = ("none", "sticky", "slip", "separate")
+WallKind = Literal["none", "sticky", "slip", "separate"]
+BOUNDARY_KINDS = get_args(WallKind)
 
 
 @dataclass(frozen=True)
 class Boundary:
     """Static wall description: ``kind`` (one of BOUNDARY_KINDS) and ``thickness`` b in cells."""
 
-    kind: str = "none"
+    kind: WallKind = "none"
     thickness: int = 3
 
     def __post_init__(self):
         if self.kind not in BOUNDARY_KINDS:
-            raise ValueError(f'boundary.kind = "{self.kind}": allowed: {", ".join(BOUNDARY_KINDS)}')
+            raise ValueError(f'Boundary.kind = "{self.kind}": allowed: {", ".join(BOUNDARY_KINDS)}')
         if not (isinstance(self.thickness, int) and self.thickness >= 0):
-            raise ValueError(f"boundary.thickness = {self.thickness!r}: expected an integer >= 0")
+            raise ValueError(f"Boundary.thickness = {self.thickness!r}: expected an integer >= 0")
 
     def wall_masks(self, grid: Grid) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """(low, high): per axis a, bool arrays of the grid's shape, node inside the lower / upper

@@ -24,7 +24,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..mac import MACGrid
 
@@ -50,10 +50,12 @@ class PressureStats(eqx.Module):
             a cell's volume gained or lost per step).
     """
 
-    iterations: Int[Array, ""]
-    residual: Float[Array, ""]
-    converged: Bool[Array, ""]
-    divergence: Float[Array, ""]
+    # ArrayLike: Python scalars build the neutral element of `loop.advance_interval`; the int
+    # and bool are floats inside diffrax's loop, which promotes every leaf to the time dtype
+    iterations: Int[ArrayLike, ""] | Float[Array, ""]
+    residual: Float[ArrayLike, ""]
+    converged: Bool[ArrayLike, ""] | Float[Array, ""]
+    divergence: Float[ArrayLike, ""]
 
     @classmethod
     def zero(cls, dtype) -> PressureStats:
@@ -205,7 +207,8 @@ def laplacian_diagonal(fluid: Bool[Array, "*cells"], faces: tuple):
     return jnp.where(fluid & (count > 0), count, 1)
 
 
-def conjugate_gradients(matvec, b, inverse_diagonal, tolerance: float, max_iterations: int):
+def conjugate_gradients(matvec, b, inverse_diagonal, tolerance: float,
+                        max_iterations: int | Int[Array, ""]):
     """Jacobi-preconditioned CG from x = 0 until |r| <= tolerance |b|: (x, (iterations, |r| / |b|))."""
     b_norm = jnp.sqrt(jnp.sum(b * b))
     goal = tolerance * b_norm
@@ -231,7 +234,7 @@ def conjugate_gradients(matvec, b, inverse_diagonal, tolerance: float, max_itera
 
 
 def project(velocity: tuple, labels: Int[Array, "*cells"], faces: tuple, mac: MACGrid, dt,
-            tolerance: float, max_iterations: int) -> tuple[tuple, PressureStats]:
+            tolerance: float, max_iterations: int | Int[Array, ""]) -> tuple[tuple, PressureStats]:
     """The divergence-free part of the face velocity (closed faces already 0) and the solve's stats.
 
     A fluid region with no air cell (a full, closed tank) makes L singular with constants in its

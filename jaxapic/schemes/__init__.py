@@ -18,5 +18,5 @@ SCHEMES: dict[str, type[TransferScheme]] = {s.name: s for s in (PIC, FLIP, PICFL
 def make_scheme(name: str, kernel: str | Kernel = "quadratic") -> TransferScheme:
     """The scheme called `name` ("pic", "flip", "pic_flip", "rpic", "apic", "mls_mpm") with `kernel`."""
     if name not in SCHEMES:
-        raise ValueError(f"scheme.name = {name!r}: unknown scheme; allowed: {', '.join(SCHEMES)}")
+        raise ValueError(f"unknown scheme {name!r}; allowed: {', '.join(SCHEMES)}")
     return SCHEMES[name](get_kernel(kernel))

@@ -17,7 +17,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .base import TransferScheme
+from .base import GridSample, TransferScheme
+
+
+def affine_fit(sample: GridSample, kernel):
+    """APIC's G2P: the interpolated velocity (d, n) and C_p = B_p D_p^-1 (d, d, n) (MLS-MPM's too)."""
+    return sample.velocity(), sample.velocity_gradient(kernel)
 
 
 @dataclass(frozen=True)
@@ -26,4 +31,4 @@ class APIC(TransferScheme):
     affine = "full"
 
     def g2p_velocity(self, particles, sample, params):
-        return sample.velocity(), sample.velocity_gradient(self.kernel)
+        return affine_fit(sample, self.kernel)

@@ -24,8 +24,9 @@ with the same code.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax
@@ -34,6 +35,7 @@ from jaxtyping import Array, Float
 
 from ..grid import Grid, GridRows, GridState
 from ..kernels import QUADRATIC, Kernel, Stencil, stencil_rows, sum_over_nodes
+from ..parameters import parameter
 from ..particles import Particles, from_rows, to_rows
 
 
@@ -44,7 +46,9 @@ class SchemeParams(eqx.Module):
         flip_ratio: the PIC/FLIP blend a in [0, 1] used by ``pic_flip`` (0 = PIC, 1 = FLIP).
     """
 
-    flip_ratio: Float[Array, ""] | float = 0.97
+    # *batch: () for one run, or the leading axes of a batch of runs that jax.vmap maps over
+    flip_ratio: Float[Array, "*batch"] | float = parameter(
+        0.97, "PIC/FLIP blend a of pic_flip (0 = PIC, 1 = FLIP)", "scheme", minimum=0.0, maximum=1.0)
 
 
 def scatter_to_nodes(st: Stencil, values: Float[Array, "s n"], grid: Grid) -> Float[Array, "*shape"]:
@@ -172,21 +176,28 @@ def p2g_scatter(st: Stencil, mass, v, affine_momentum, grid: Grid, moment_moment
 
 
 @dataclass(frozen=True)
-class TransferScheme:
-    """Base of all transfer schemes.
+class TransferScheme(ABC):
+    """The interface of every transfer scheme (abstract; each concrete scheme is final).
+
+    A new scheme is one file: a frozen dataclass subclassing this with its `g2p_velocity` (and,
+    where it moves particles its own way, `update_positions`), and one line in the registry of
+    ``schemes/__init__.py``. A traced parameter of it is a field of `SchemeParams`.
 
     Class attributes:
-        name: the config name (``scheme.name``).
+        name: the registry name (``scheme.name`` of a config).
         affine: what the scheme keeps in ``Particles.C``: "none" (always 0), "rigid" (the skew part,
             an angular velocity) or "full" (the whole affine matrix).
         force_form: how a step applies stress: "gradient" (classical MPM grid force with grad w)
             or "mls" (MLS-MPM, through the affine momentum in P2G).
+        staggered: whether it also runs on the staggered MAC grid (``dynamics.Incompressible``,
+            which carries no stress).
     """
 
     kernel: Kernel = QUADRATIC
-    name: ClassVar[str] = ""
-    affine: ClassVar[str] = "none"
-    force_form: ClassVar[str] = "gradient"
+    name: ClassVar[str]
+    affine: ClassVar[Literal["none", "rigid", "full"]] = "none"
+    force_form: ClassVar[Literal["gradient", "mls"]] = "gradient"
+    staggered: ClassVar[bool] = True
 
     def project_affine(self, C: Float[Array, "..."], axes: tuple[int, int] = (0, 1)) -> Float[Array, "..."]:
         """The part of C this scheme represents (used on initial states and in P2G); `axes` are C's
@@ -208,7 +219,7 @@ class TransferScheme:
         the B_p whose angular momentum G2P conserved (Jiang et al. 2015, Sec. 5.3)."""
         return self.affine != "none" and self.kernel.inverse_inertia is None
 
-    def with_moment(self, particles: Particles, inertia: Float[Array, "n d d"]) -> Particles:
+    def with_moment(self, particles: Particles, inertia: Float[Array, " n #d d"]) -> Particles:
         """`particles` (public layout) with ``B`` as this scheme keeps it: where carried, the given
         B or else C_p D_p from `inertia` (row a: the diagonal of D_p over component a's nodes);
         else None."""
@@ -262,14 +273,20 @@ class TransferScheme:
     def g2p_sample(self, particles: Particles, sample: GridSample, params: SchemeParams | None = None):
         """`particles` (`to_rows` layout) with the v and C of `g2p_velocity` and, where carried,
         B_p = C_p D_p with the D_p of this fit (``sample.inertia()``). B is updated only where
-        `particles` already carry it (`with_moment`, `step.initial_state`), so G2P keeps the
+        `particles` already carry it (`with_moment`, ``Model.init``), so G2P keeps the
         pytree structure of its input (lax.scan carries); without it P2G falls back to m_p C_p at
         the current positions."""
         v, C = self.g2p_velocity(particles, sample, params or SchemeParams())
         carried = self.carries_moment and particles.B is not None
         return particles.replace(v=v, C=C, B=C * sample.inertia() if carried else None)
 
+    @abstractmethod
     def g2p_velocity(self, particles: Particles, sample: GridSample, params: SchemeParams):
         """New particle velocity (d, n) and affine matrix (d, d, n) from the grid `sample`, for
         particles in the `to_rows` layout; each scheme defines it."""
-        raise NotImplementedError
+
+    def update_positions(self, particles: Particles, moved: Particles, sample: GridSample,
+                         params: SchemeParams, dt) -> Float[Array, "d n"]:
+        """The new positions (d, n) of the collocated step, from `particles` before G2P and `moved`
+        after it (both `to_rows` layout) and the grid `sample` G2P read: x + dt v by default."""
+        return particles.x + dt * moved.v

@@ -13,17 +13,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .apic import APIC
+from .apic import affine_fit
+from .base import TransferScheme
 
 
 @dataclass(frozen=True)
-class MLSMPM(APIC):
+class MLSMPM(TransferScheme):
     name = "mls_mpm"
+    affine = "full"
     force_form = "mls"
+    staggered = False
 
     def __post_init__(self):
         if self.kernel.inverse_inertia is None:
             raise ValueError(
-                f'scheme.name = "mls_mpm" with scheme.kernel = "{self.kernel.name}": MLS-MPM needs a '
-                'constant D_p; allowed kernels: "quadratic", "cubic"'
+                f'MLSMPM(kernel={self.kernel.name}): MLS-MPM needs a constant D_p; allowed kernels: '
+                '"quadratic", "cubic"'
             )
+
+    def g2p_velocity(self, particles, sample, params):
+        return affine_fit(sample, self.kernel)

@@ -9,21 +9,30 @@ that name the key, the value and what is allowed, raised before anything is comp
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from .grid import Grid
-from .kernels import KERNELS
-from .options import ConfigError, Option, check_option, check_table
-from .physics.boundary import BOUNDARY_KINDS
-from .scenes import SCENES
-from .schemes import SCHEMES, make_scheme
-from .step import ADVECTION, ELASTIC_MATERIALS, MODELS
+import equinox as eqx
 
+from ..dynamics import ADVECTION
+from ..grid import Grid
+from ..kernels import KERNELS
+from ..materials import material_names
+from ..parameters import Parameter
+from ..physics.boundary import BOUNDARY_KINDS
+from ..schemes import SCHEMES, make_scheme
+from ..state import Params
+from .options import ConfigError, Option, check_option, check_table
+from .scenes import SCENES
+
+# physics.model: which stages a config composes (``build.model_of``)
+MODELS = ("none", "elastic", "fluid_wc", "incompressible")
+ELASTIC_MATERIALS = material_names("elastic")
 # the schemes and walls the incompressible (MAC grid) model runs with
-INCOMPRESSIBLE_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
+INCOMPRESSIBLE_SCHEMES = tuple(name for name, scheme in SCHEMES.items() if scheme.staggered)
 INCOMPRESSIBLE_WALLS = ("slip", "sticky", "none")
 
 # The default time.diagnostics_every: the smallest k whose float64 diagnostics cost <= ~10% of the
@@ -32,6 +41,51 @@ INCOMPRESSIBLE_WALLS = ("slip", "sticky", "none")
 # 11.9% and 0.1% / 9.3%). A config without the key gets the largest divisor of time.save_every up
 # to this.
 DIAGNOSTICS_EVERY = 5
+
+
+# The core's errors name its own fields; these are the config keys that set them (`in_config_terms`).
+CONFIG_KEYS = {
+    "Incompressible.pressure_tolerance": "physics.pressure_tolerance",
+    "Incompressible.pressure_max_iterations": "physics.pressure_max_iterations",
+    "Incompressible.advection": "physics.advection",
+    "Boundary.kind": "boundary.kind",
+    "Boundary.thickness": "boundary.thickness",
+}
+
+
+def in_config_terms(message: str) -> str:
+    """A library error message with the field names of `CONFIG_KEYS` replaced by config keys."""
+    for field, key in CONFIG_KEYS.items():
+        message = message.replace(field, key)
+    return message
+
+
+def declared_parameters(cls=Params, path: tuple = ()) -> dict[str, tuple[Parameter, tuple]]:
+    """{config key: (its Parameter, its path of field names in `Params`)} of every traced parameter
+    a stage declares (``jaxapic.parameters``), in declaration order."""
+    out = {}
+    for field in dataclasses.fields(cls):
+        if "parameter" in field.metadata:
+            spec = field.metadata["parameter"]
+            out[f"{spec.section}.{field.name}"] = (spec, (*path, field.name))
+        elif isinstance(field.default, eqx.Module):
+            out.update(declared_parameters(type(field.default), (*path, field.name)))
+    return out
+
+
+PARAMETERS = declared_parameters()
+# config key -> the Params leaf it sets (``jaxapic grad --wrt``, sweeps)
+PARAMETER_LEAVES = {key: (lambda p, path=path: functools.reduce(getattr, path, p))
+                    for key, (_, path) in PARAMETERS.items()}
+
+
+def parameter_options(section: str) -> dict[str, Option]:
+    """The `Option`s of the traced parameters declared for config `section`."""
+    return {key.split(".", 1)[1]: Option(spec.default, spec.kind, spec.doc, minimum=spec.minimum,
+                                         maximum=spec.maximum, positive=spec.positive,
+                                         interval=spec.interval, traced=True)
+            for key, (spec, _) in PARAMETERS.items() if spec.section == section}
+
 
 TOP_LEVEL = {
     "precision": Option("float64", "str", "dtype of the particle and grid state",
@@ -46,8 +100,7 @@ SECTIONS: dict[str, dict[str, Option]] = {
     "scheme": {
         "name": Option("apic", "str", "transfer scheme", choices=tuple(SCHEMES)),
         "kernel": Option("quadratic", "str", "B-spline interpolation kernel", choices=tuple(KERNELS)),
-        "flip_ratio": Option(0.97, "float", "PIC/FLIP blend a of pic_flip (0 = PIC, 1 = FLIP)",
-                             minimum=0.0, maximum=1.0, traced=True),
+        **parameter_options("scheme"),
     },
     "grid": {
         "shape": Option((64, 64), "int_vector", "nodes per axis; its length (2 or 3) is the dimension "
@@ -75,10 +128,7 @@ SECTIONS: dict[str, dict[str, Option]] = {
                         choices=MODELS),
         "material": Option("fixed_corotated", "str", "elastic energy density (model = elastic)",
                            choices=ELASTIC_MATERIALS),
-        "youngs_modulus": Option(1e4, "float", "Young's modulus E (elastic)", positive=True, traced=True),
-        "poisson_ratio": Option(0.2, "float", "Poisson's ratio nu in (-1, 0.5) (elastic)", traced=True),
-        "bulk_modulus": Option(400.0, "float", "bulk modulus K (fluid_wc)", positive=True, traced=True),
-        "gravity": Option(None, "vector", "gravitational acceleration; default 0", traced=True),
+        **parameter_options("physics"),
         "advection": Option("midpoint", "str", "Runge-Kutta step moving the particles through the "
                             "divergence-free velocity (incompressible)", choices=tuple(ADVECTION)),
         "pressure_tolerance": Option(None, "float", "relative residual |r|/|b| the pressure CG must "
@@ -164,13 +214,12 @@ def parse_config(raw: dict) -> Config:
                               '"slip" (free-slip walls, boundary.thickness solid cells), "sticky" '
                               '(no-slip walls) or "none" (the domain edge is a free-slip wall)')
     values["time"]["diagnostics_every"] = diagnostics_every(values["time"])
-    nu = values["physics"]["poisson_ratio"]
-    if not -1 < nu < 0.5:
-        raise ConfigError(f"physics.poisson_ratio = {nu!r}: expected a number in (-1, 0.5), open")
     try:
         make_scheme(values["scheme"]["name"], values["scheme"]["kernel"])
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
+    except ValueError as err:  # the scheme's own reason, with the config's keys
+        reason = str(err).split(": ", 1)[-1]
+        raise ConfigError(f'scheme.name = "{values["scheme"]["name"]}" with scheme.kernel = '
+                          f'"{values["scheme"]["kernel"]}": {reason}') from None
     scene_raw = raw.get("scene", {})
     if not isinstance(scene_raw, dict):
         raise ConfigError(f"scene = {scene_raw!r}: expected a table, e.g. [scene] kind = \"rotating_disk\"; "

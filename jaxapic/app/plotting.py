@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write, read_run, save_figure
+from ..diagnostics import total_energy
 from .options import ConfigError
+from .reports import save_figure
+from .runfiles import atomic_write, read_run
 
 
 def _label(run: dict, path: Path) -> str:
@@ -129,3 +131,34 @@ def describe_run(path: str | Path) -> str:
         first, last = np.asarray(value[0]), np.asarray(value[-1])
         lines.append(f"{name}: {np.array2string(first, precision=6)} -> {np.array2string(last, precision=6)}")
     return "\n".join(lines)
+
+
+def plot_sweep_summary(rows: list[dict], curves: list[dict], path: Path) -> Path:
+    """Energy and angular momentum of every run of a sweep (its summary rows and diagnostics);
+    runs that went non-finite are left out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(13, 4.2))
+    axis = "time"
+    swept = [k for k in rows[0] if "." in k]
+    colours = plt.get_cmap("tab20" if len(rows) <= 20 else "viridis")(np.linspace(0, 1, len(rows)))
+    for row, d, colour in zip(rows, curves, colours, strict=True):
+        if row["non-finite"]:
+            continue
+        label = ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in swept)
+        E = total_energy(d)
+        t, axis = record_axis(d)
+        ax_E.plot(t, E / E[0] if E[0] != 0 else E, label=label, color=colour)
+        L = d["angular_momentum"]
+        ax_L.plot(t, L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=colour)
+    ax_E.set_title("total energy E / E(0)")
+    ax_L.set_title("angular momentum about the origin (3D: |L|)")
+    for ax in (ax_E, ax_L):
+        ax.set_xlabel(axis)
+        ax.grid(alpha=0.3)
+    fig.legend(loc="center right", fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0, 0.74, 1))
+    return save_figure(fig, path)

@@ -26,15 +26,15 @@ import h5py
 import jax
 import numpy as np
 
+from ..particles import Particles, make_particles
 from .options import ConfigError
-from .particles import Particles, make_particles
 
 REQUIRED_DATASETS = ("x", "v", "mass", "volume")
 OPTIONAL_DATASETS = ("C", "F")
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike):
+def atomic_write(path: str | os.PathLike):  # also the writer of every report (``reports``)
     """Yield a temporary path beside `path`; rename it to `path` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -46,53 +46,19 @@ def atomic_write(path: str | os.PathLike):
         tmp.unlink(missing_ok=True)
 
 
-def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
-    """Rows of dicts (the first row's keys are the header) as a CSV file, written atomically."""
-    import csv
-
-    with atomic_write(path) as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return Path(path)
-
-
-def markdown_table(header: list[str], rows: list[list], left: int = 1) -> list[str]:
-    """The lines of a Markdown table: the first `left` columns left-aligned, the rest right."""
-    line = lambda cells: f"| {' | '.join(map(str, cells))} |"  # noqa: E731
-    return [line(header), "|" + "---|" * left + "---:|" * (len(header) - left), *map(line, rows)]
-
-
-def write_text(path: str | os.PathLike, lines: list[str]) -> Path:
-    """Lines of text as a file, written atomically."""
-    with atomic_write(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
-    return Path(path)
-
-
-def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
-    """Save a matplotlib figure atomically (format from the suffix) and close it."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    return path
-
-
 def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Particles:
     """Read and validate an initial-state file for a grid of dimension `ndim`.
 
     Raises ConfigError naming the file and dataset when a required dataset is missing, shapes
     disagree, values are not finite, or mass / volume are not positive. C defaults to 0, F to I.
+    A material's internal state, where present, is read from /particles/internal/<name> (N, ...).
     """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"initial-state file {str(path)!r} does not exist")
     arrays = {}
     needs = ("an initial-state file needs " + ", ".join(f"/particles/{n}" for n in REQUIRED_DATASETS)
-             + " (optional: /particles/C, /particles/F)")
+             + " (optional: /particles/C, /particles/F, /particles/internal/<name>)")
     if not h5py.is_hdf5(path):
         raise ConfigError(f"initial-state file {str(path)!r} is not an HDF5 file; {needs}")
     try:
@@ -109,9 +75,13 @@ def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Partic
                 arrays[name] = np.asarray(f[key][()], dtype=np.float64)
             elif name in REQUIRED_DATASETS:
                 raise ConfigError(f"{path}: dataset {key} is missing; {needs}")
+        internal = {f"internal/{k}": np.asarray(v[()], dtype=np.float64)
+                    for k, v in f["particles"].get("internal", {}).items()}
     n = arrays["x"].shape[0] if arrays["x"].ndim == 2 else -1
     expected = {"x": (n, ndim), "v": (n, ndim), "mass": (n,), "volume": (n,),
                 "C": (n, ndim, ndim), "F": (n, ndim, ndim)}
+    expected.update({k: (n, *a.shape[1:]) for k, a in internal.items()})
+    arrays.update(internal)
     for name, a in arrays.items():
         if a.shape != expected[name] or n < 1:
             want = "(N, d)" if n < 1 else str(expected[name])
@@ -134,14 +104,20 @@ def read_initial_state(path: str | os.PathLike, ndim: int, dtype=None) -> Partic
             )
     if "F" in arrays:  # J = det F unless the file says otherwise
         arrays["J"] = np.linalg.det(arrays["F"])
-    return make_particles(dtype=dtype, **arrays)
+    internal = {k.split("/", 1)[1]: arrays.pop(k) for k in list(arrays) if k.startswith("internal/")}
+    particles = make_particles(dtype=dtype, **arrays)
+    return particles.replace(internal={k: jax.numpy.asarray(v, particles.x.dtype)
+                                       for k, v in internal.items()})
 
 
 def write_initial_state(path: str | os.PathLike, particles: Particles) -> None:
-    """Write `particles` (x, v, mass, volume, C, F) as an initial-state file, atomically."""
+    """Write `particles` (x, v, mass, volume, C, F and any internal state) as an initial-state file,
+    atomically."""
     with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
         for name in REQUIRED_DATASETS + OPTIONAL_DATASETS:
             f[f"/particles/{name}"] = np.asarray(getattr(particles, name))
+        for name, a in particles.internal.items():
+            f[f"/particles/internal/{name}"] = np.asarray(a)
 
 
 def _xdmf(h5_name: str, times: np.ndarray, shapes: dict[str, tuple], precision: dict[str, int]) -> str:
@@ -199,12 +175,16 @@ def write_xdmf(path: str | os.PathLike) -> Path:
 
 
 def state_arrays(state) -> dict[str, np.ndarray]:
-    """Host copies of every leaf of a pytree (a `State`), named by key path: particles/x, step, ..."""
+    """Host copies of every leaf of a pytree (a `State`), named by key path: particles/x, step, ...,
+    particles/internal/<name> for a material's internal state."""
     leaves = jax.tree_util.tree_flatten_with_path(state)[0]
-    return {"/".join(str(getattr(k, "name", k)) for k in path): np.asarray(leaf) for path, leaf in leaves}
+    def name(k):  # a field (GetAttrKey) or a key of a dict (DictKey: internal state)
+        return str(getattr(k, "name", getattr(k, "key", k)))
+
+    return {"/".join(name(k) for k in path): np.asarray(leaf) for path, leaf in leaves}
 
 
-def restore_state(template, arrays: dict[str, np.ndarray]):
+def restore_state(template, arrays: dict[str, np.ndarray | np.generic]):
     """The pytree `template` with its leaves replaced by `arrays` (as from `state_arrays`), checking
     that names, shapes and dtypes agree."""
     expected = state_arrays(template)
@@ -218,7 +198,7 @@ def restore_state(template, arrays: dict[str, np.ndarray]):
     return jax.tree.unflatten(treedef, [jax.numpy.asarray(arrays[name]) for name in expected])
 
 
-def read_group(group: h5py.Group) -> dict[str, np.ndarray]:
+def read_group(group: h5py.Group) -> dict[str, np.ndarray | np.generic]:  # scalars: np.generic
     """Every dataset under an HDF5 group, by its path relative to the group."""
     out = {}
     group.visititems(lambda name, obj: out.__setitem__(name, obj[()])
@@ -283,7 +263,7 @@ class RunWriter:
         return cls(path, f)
 
     @classmethod
-    def reopen(cls, path: str | os.PathLike) -> tuple[RunWriter, dict[str, np.ndarray]]:
+    def reopen(cls, path: str | os.PathLike) -> tuple[RunWriter, dict[str, np.ndarray | np.generic]]:
         """Open a cut-short output file to continue it: drops rows written after its last checkpoint
         and returns (writer, the checkpointed state's arrays)."""
         path = Path(path)

@@ -34,9 +34,10 @@ class Option:
     Attributes:
         default: value when absent; None means "derived from other keys" (see ``doc``).
         kind: one of KIND_DESCRIPTION.
-        doc: one line for README and error messages.
+        doc: one line for the config reference (docs/config.md) and error messages.
         choices: allowed values of a "str" option.
-        minimum / maximum: inclusive bounds of a number; ``positive`` requires > 0.
+        minimum / maximum: inclusive bounds of a number; ``positive`` requires > 0; ``interval``
+            an open interval (lo, hi).
         required: the key must be given.
         traced: the value only enters the run through arrays (a parameter leaf, dt or an initial
             velocity), so sweeps batch over it and ``jaxapic grad --wrt`` differentiates by it.
@@ -49,6 +50,7 @@ class Option:
     minimum: float | None = None
     maximum: float | None = None
     positive: bool = False
+    interval: tuple[float, float] | None = None
     required: bool = False
     traced: bool = False
 
@@ -71,6 +73,8 @@ def _check_number(key, value, opt: Option, allowed: str):
         raise _bad(key, value, f"{allowed} >= {opt.minimum}")
     if opt.maximum is not None and value > opt.maximum:
         raise _bad(key, value, f"{allowed} <= {opt.maximum}")
+    if opt.interval is not None and not opt.interval[0] < value < opt.interval[1]:
+        raise _bad(key, value, f"{allowed} in ({opt.interval[0]:g}, {opt.interval[1]:g}), open")
     return value
 
 

@@ -1,38 +1,21 @@
-"""Constitutive models, each defined by its energy density so stress comes from ``jax.grad``.
+"""The closest proper rotation R to a deformation gradient F (the polar decomposition F = R S), finite
+with finite derivatives everywhere, for the corotated energy densities.
 
-    fixed_corotated  psi(F) = mu |F - R|^2 + lambda/2 (J - 1)^2        (Stomakhin et al. 2012)
-    neo_hookean      psi(F) = mu/2 (tr F^T F - d) - mu log J + lambda/2 (log J)^2
-    fluid_wc         psi(J) = K (J - 1 - log J), so the Kirchhoff stress is tau = K (J - 1) I
-                     (the weakly compressible fluid of the mpm88 example; J is tracked per particle)
-
-Energies are per unit initial volume; the Kirchhoff stress is tau = P F^T = dpsi/dF F^T (elastic)
-or J dpsi/dJ I (fluid). R is the closest proper rotation to F (det R = +1 also for inverted F,
-det F < 0; Irving et al. 2004), in 2D by a closed form, in 3D as the top eigenvector of Horn's 4x4
-quaternion matrix (Horn 1987) with a custom JVP, not an SVD, so values and derivatives stay finite
-at F = I, at repeated singular values (where SVD derivatives divide by sigma_i - sigma_j) and at
-det F = 0. det F is a cofactor expansion (``rotation.determinant``).
+In 2D by a closed form; in 3D as the top eigenvector of Horn's 4x4 quaternion matrix (Horn 1987)
+with a custom JVP, not an SVD, so values and derivatives stay finite at F = I, at repeated singular
+values (where SVD derivatives divide by sigma_i - sigma_j) and at det F = 0; det R = +1 also for
+inverted F, det F < 0 (Irving et al. 2004).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import ClassVar
-
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..rotation import axial, determinant, skew
+from ..rotation import axial, skew
 
 ROTATION_SQUARINGS = 14  # power 2^14 of the shifted Horn matrix; see closest_rotation_3d
-
-
-def lame_parameters(youngs_modulus, poisson_ratio):
-    """(mu, lambda) from Young's modulus E and Poisson's ratio nu (3D / plane strain)."""
-    mu = youngs_modulus / (2 * (1 + poisson_ratio))
-    lam = youngs_modulus * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
-    return mu, lam
 
 
 def _horn_matrix(F: Float[Array, "3 3"]) -> Float[Array, "4 4"]:
@@ -109,75 +92,3 @@ def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
         c, s = jnp.where(degenerate, 1.0, c / norm), jnp.where(degenerate, 0.0, s / norm)
         return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
     return closest_rotation_3d(F)
-
-
-class MaterialParams(eqx.Module):
-    """Traced material constants (vmap and grad reach them).
-
-    Attributes:
-        youngs_modulus: E, stress units (elastic models).
-        poisson_ratio: nu in (-1, 0.5) (elastic models).
-        bulk_modulus: K, stress units (fluid_wc).
-    """
-
-    youngs_modulus: Float[Array, ""] | float = 1e4
-    poisson_ratio: Float[Array, ""] | float = 0.2
-    bulk_modulus: Float[Array, ""] | float = 400.0
-
-
-@dataclass(frozen=True)
-class Material:
-    """A constitutive model; ``tracks`` says which particle field it reads ("F" or "J")."""
-
-    name: ClassVar[str] = ""
-    tracks: ClassVar[str] = "F"
-
-    def energy_density(self, F, J, params: MaterialParams):
-        """psi per unit initial volume of one particle (F (d, d), J ())."""
-        raise NotImplementedError
-
-    def kirchhoff_stress(self, F, J, params: MaterialParams):
-        """tau (d, d) of one particle, from jax.grad of the energy density."""
-        if self.tracks == "J":
-            dpsi_dJ = jax.grad(self.energy_density, argnums=1)(F, J, params)
-            return J * dpsi_dJ * jnp.eye(F.shape[-1], dtype=F.dtype)
-        P = jax.grad(self.energy_density, argnums=0)(F, J, params)
-        return P @ F.T
-
-
-@dataclass(frozen=True)
-class FixedCorotated(Material):
-    """psi = mu |F - R|^2 + lambda/2 (J - 1)^2 with R the closest proper rotation: defined for every
-    F, inverted (det F <= 0) included, where it pushes back towards det F = 1."""
-
-    name = "fixed_corotated"
-
-    def energy_density(self, F, J, params):
-        mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
-        R = polar_rotation(F)
-        return mu * jnp.sum((F - R) ** 2) + 0.5 * lam * (determinant(F) - 1) ** 2
-
-
-@dataclass(frozen=True)
-class NeoHookean(Material):
-    """psi = mu/2 (tr F^T F - d) - mu log J + lambda/2 (log J)^2: undefined (NaN) for det F <= 0, so
-    an inverted particle poisons the run; use fixed_corotated where inversion can happen."""
-
-    name = "neo_hookean"
-
-    def energy_density(self, F, J, params):
-        mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
-        log_det = jnp.log(determinant(F))
-        return 0.5 * mu * (jnp.sum(F * F) - F.shape[-1]) - mu * log_det + 0.5 * lam * log_det**2
-
-
-@dataclass(frozen=True)
-class WeaklyCompressibleFluid(Material):
-    name = "fluid_wc"
-    tracks = "J"
-
-    def energy_density(self, F, J, params):
-        return params.bulk_modulus * (J - 1 - jnp.log(J))
-
-
-MATERIALS = {m.name: m for m in (FixedCorotated, NeoHookean, WeaklyCompressibleFluid)}

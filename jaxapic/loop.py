@@ -33,16 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Int
 
-from .diagnostics import particle_diagnostics
 from .grid import Grid
-from .mac import MACGrid
+from .materials import MaterialParams
+from .model import Model
 from .particles import Particles
-from .physics.boundary import Boundary
 from .physics.fluid import PressureStats
-from .physics.materials import MaterialParams
-from .physics.stability import cfl_number
 from .schemes import SchemeParams, TransferScheme
-from .step import Params, Physics, State, initial_state, make_step, shard_particles
+from .state import Params, State
 
 
 class NonFiniteError(RuntimeError):
@@ -62,8 +59,8 @@ def first_failure(diagnostics: dict) -> tuple[int, str] | None:
             residual = float(np.asarray(diagnostics["pressure_residual"])[row])
             iterations = int(np.asarray(diagnostics["pressure_iterations"])[row])
             worst = (row, f"the pressure solve did not converge (relative residual {residual:.3g} after "
-                          f"{iterations} iterations; see physics.pressure_tolerance and "
-                          "physics.pressure_max_iterations)")
+                          f"{iterations} iterations; see Incompressible.pressure_tolerance and "
+                          "Incompressible.pressure_max_iterations)")
     for name, values in diagnostics.items():
         values = np.asarray(values, float)
         bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
@@ -110,33 +107,6 @@ def segment_lengths(start: int, steps: int, save_every: int) -> list[int]:
     return np.diff(saved[saved >= start]).tolist()
 
 
-def observe(state: State, params: Params, dt, grid: Grid, scheme: TransferScheme, physics: Physics):
-    """Every diagnostic of a state (docs/design.md §4), accumulated in float64 when enabled."""
-    p = state.particles
-    staggered = physics.model == "incompressible"
-    inertia = MACGrid(grid).inertia_rows(p.x, scheme.kernel) if staggered else None
-    diag = particle_diagnostics(p, grid, scheme.kernel, inertia)
-    wide = jnp.result_type(float)
-    diag["grid_kinetic_energy"] = state.grid_kinetic_energy
-    gravity = jnp.asarray(params.gravity, wide)
-    diag["potential_energy"] = -jnp.sum(p.mass.astype(wide) * (p.x.astype(wide) @ gravity))
-    material = physics.constitutive
-    if material is not None:
-        psi = jax.vmap(material.energy_density, in_axes=(0, 0, None))(p.F, p.J, params.material)
-        diag["elastic_energy"] = jnp.sum(p.volume.astype(wide) * psi.astype(wide))
-    diag["out_of_domain"] = state.out_of_domain.astype(wide)  # float: diffrax fills save buffers with inf
-    speed = jnp.sqrt(jnp.max(jnp.sum(p.v.astype(wide) ** 2, axis=-1)))
-    material_wide = jax.tree.map(lambda a: jnp.asarray(a, wide), params.material)
-    diag["cfl"] = cfl_number(physics.model, material_wide, p.mass.astype(wide), p.volume.astype(wide), speed,
-                             jnp.asarray(dt, wide), grid.dx)  # what the dt guard checks
-    if state.pressure is not None:
-        diag["pressure_iterations"] = state.pressure.iterations.astype(wide)
-        diag["pressure_residual"] = state.pressure.residual.astype(wide)
-        diag["pressure_converged"] = state.pressure.converged.astype(wide)
-        diag["divergence"] = state.pressure.divergence.astype(wide)
-    return diag
-
-
 def worst_pressure(a: PressureStats, b: PressureStats) -> PressureStats:
     """The worse of two pressure solves' statistics, leaf by leaf: converged min, iterations,
     residual and divergence max (NaN wins)."""
@@ -179,7 +149,7 @@ def advance_interval(step_fn: Callable, state: State, count: Int[Array, ""], eve
 
 
 class StepSolver(diffrax.AbstractSolver):
-    """A diffrax solver whose step is one jaxapic step (``step.make_step``), or with an int `every`
+    """A diffrax solver whose step is one jaxapic step (``Model.step_function``), or with an int `every`
     an `advance_interval` of up to `every` steps (a while loop of `loop` kind).
 
     Solver time counts physical steps: ``diffeqsolve(..., t0=0, t1=n, dt0=every)`` with
@@ -222,7 +192,7 @@ class StepSolver(diffrax.AbstractSolver):
 _NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a term; StepSolver ignores it
 
 
-def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, length,
+def solve(state: State, params: Params, dt, model: Model, length,
           adjoint: diffrax.AbstractAdjoint | None = None,
           progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None,
           final: Callable | None = None, max_steps: int | None = None,
@@ -249,18 +219,14 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     the diagnostics by any pytree of the state recorded at the same steps (a tip trajectory, say);
     ``final(state)`` replaces the returned final state by any pytree of it (an objective: then no
     copy of the state is saved at t1). With `devices` > 1 the particles are split over the first
-    `devices` of ``jax.devices()``, each scattering into its own grid copy (``step.shard_particles``;
+    `devices` of ``jax.devices()``, each scattering into its own grid copy (``Model.sharded_step``;
     collocated grid, a particle count the device count divides).
     """
     dtype = state.particles.x.dtype
-    if devices > 1:
-        step = shard_particles(lambda axis: make_step(scheme, physics, boundary, grid, axis),
-                               jax.devices()[:devices], state)
-    else:
-        step = make_step(scheme, physics, boundary, grid)
+    step = model.sharded_step(jax.devices()[:devices], state) if devices > 1 else model.step_function()
     native = lambda y: jax.tree.map(lambda a, like: a.astype(like.dtype), y, state)  # noqa: E731
     if save is None:
-        look = lambda t, y, args: observe(y, args[0], args[1], grid, scheme, physics)  # noqa: E731
+        look = lambda t, y, args: model.observe(y, args[0], args[1])  # noqa: E731
     else:
         look = lambda t, y, args: save(native(y))  # noqa: E731
     # the state is saved as diffrax holds it (integer leaves promoted: their save buffers start as inf)
@@ -283,36 +249,31 @@ def solve(state: State, params: Params, dt, scheme, physics, boundary, grid, len
     return (native(last) if final is None else last), observations
 
 
-def advance_core(state: State, params: Params, dt, scheme, physics, boundary, grid, length,
+def advance_core(state: State, params: Params, dt, model: Model, length,
                  max_steps: int | None = None, diagnostics_every: int = 1, devices: int = 1):
     """`length` steps from `state`: (state, observations at `record_steps`, padded with inf to
     ceil(max_steps / diagnostics_every) rows for a traced `length` <= `max_steps`); the loop of runs
     and sweeps. Nothing differentiates it in reverse, so it is `solve` with
     ``diffrax.ForwardMode()``: plain while loops, which compile 25-30% faster than the checkpointed
     ones of the default adjoint (mpm88 and the colliding disks), and still allow ``jax.jvp``."""
-    return solve(state, params, dt, scheme, physics, boundary, grid, length, max_steps=max_steps,
+    return solve(state, params, dt, model, length, max_steps=max_steps,
                  diagnostics_every=diagnostics_every, devices=devices, adjoint=diffrax.ForwardMode())
 
 
-STATIC = ("scheme", "physics", "boundary", "grid")
-
-
-@partial(jax.jit, static_argnames=STATIC + ("batched", "max_length", "every", "devices"))
-def _advance(state, params, dt, scheme, physics, boundary, grid, length, batched, max_length, every,
-             devices=1):
+@partial(jax.jit, static_argnames=("model", "batched", "max_length", "every", "devices"))
+def _advance(state, params, dt, model, length, batched, max_length, every, devices=1):
     """`length` (traced, <= the static `max_length`) steps, diagnostics every `every`, particles split
     over `devices`: one compile per run serves its frame intervals of every length (the last one is
     often shorter)."""
     length = jnp.asarray(length, jnp.int32)
-    core = partial(advance_core, scheme=scheme, physics=physics, boundary=boundary, grid=grid, length=length,
-                   max_steps=max_length, diagnostics_every=every, devices=devices)
+    core = partial(advance_core, model=model, length=length, max_steps=max_length, diagnostics_every=every,
+                   devices=devices)
     return jax.vmap(core)(state, params, dt) if batched else core(state, params, dt)
 
 
-@partial(jax.jit, static_argnames=("scheme", "physics", "grid", "batched"))
-def _observe(state, params, dt, scheme, physics, grid, batched):
-    look = partial(observe, grid=grid, scheme=scheme, physics=physics)
-    return jax.vmap(look)(state, params, dt) if batched else look(state, params, dt)
+@partial(jax.jit, static_argnames=("model", "batched"))
+def _observe(state, params, dt, model, batched):
+    return jax.vmap(model.observe)(state, params, dt) if batched else model.observe(state, params, dt)
 
 
 def frame_arrays(state: State) -> dict:
@@ -336,8 +297,8 @@ def _check_finite(obs: dict, steps: np.ndarray, since: np.ndarray, dt: float) ->
         raise NonFiniteError(f"step {step} (t = {step * dt:.6g}): {what}{where}")
 
 
-def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid, state: State,
-                 params: Params, dt, steps: int, save_every: int, *, start: int = 0,
+def run_segments(model: Model, state: State, params: Params, dt, steps: int, save_every: int, *,
+                 start: int = 0,
                  batched: bool = False, check_finite: bool = True, progress: bool = False,
                  on_segment: Callable | None = None, diagnostics_every: int = 1, devices: int = 1) -> State:
     """Advance `state` (at step `start`, a frame step) to step `steps`, one frame interval per call of
@@ -355,19 +316,19 @@ def run_segments(scheme: TransferScheme, physics: Physics, boundary: Boundary, g
 
     on_segment = on_segment or (lambda *_: None)
     if start == 0:
-        first = jax.tree.map(np.asarray, _observe(state, params, dt, scheme, physics, grid, batched))
+        first = jax.tree.map(np.asarray, _observe(state, params, dt, model, batched))
         first = jax.tree.map(lambda a: a[:, None] if batched else a[None], first)
         if check_finite:
             _check_finite(first, np.zeros(1, int), np.zeros(1, int), float(dt))
         on_segment(state, first, np.zeros(1, int))
     bar = tqdm(total=steps, initial=start, unit="step", disable=None if progress else True, leave=False,
-               desc=f"{scheme.name}", dynamic_ncols=True)
+               desc=f"{model.scheme.name}", dynamic_ncols=True)
     with bar:
         step = start
         max_length = max(1, min(save_every, steps))  # the same for a run and its resumed rest
         for length in segment_lengths(start, steps, save_every):
-            state, obs = _advance(state, params, dt, scheme, physics, boundary, grid, length, batched,
-                                  max_length, diagnostics_every, devices)
+            state, obs = _advance(state, params, dt, model, length, batched, max_length, diagnostics_every,
+                                  devices)
             recorded = record_steps(step, length, diagnostics_every)
             rows = (slice(None), slice(len(recorded))) if batched else slice(len(recorded))  # drop padding
             obs = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], obs)
@@ -416,13 +377,12 @@ class BatchCollector:
             run.add({k: v[i] for k, v in obs.items()}, recorded, {k: v[i] for k, v in frame.items()})
 
 
-def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid: Grid,
-             particles: Particles, params: Params, dt, steps: int, save_every: int | None = None,
-             check_finite: bool = True, progress: bool = False, diagnostics_every: int = 1,
-             devices: int = 1) -> Run:
-    """Run `steps` steps of ``make_step(scheme, physics, boundary, grid)``, compiled.
+def simulate(model: Model, particles: Particles, params: Params, dt, steps: int,
+             save_every: int | None = None, check_finite: bool = True, progress: bool = False,
+             diagnostics_every: int = 1, devices: int = 1) -> Run:
+    """Run `steps` steps of `model`, compiled.
 
-    `particles` should come from ``scheme.prepare``. `params` and `dt` are traced: new values reuse
+    `particles` should come from ``model.prepare``. `params` and `dt` are traced: new values reuse
     the compiled loop (one compile per run). Diagnostics, each (T, ...), one row per recorded
     step: step 0, every `diagnostics_every` steps within each frame interval and at its end (T =
     steps + 1 for 1): time, step, mass, linear_momentum, angular_momentum, kinetic_energy,
@@ -437,8 +397,8 @@ def simulate(scheme: TransferScheme, physics: Physics, boundary: Boundary, grid:
     """
     save_every = save_every or max(steps, 1)
     collect = RunCollector()
-    start = initial_state(particles, scheme, grid, physics, boundary)
-    last = run_segments(scheme, physics, boundary, grid, start, params, dt, steps, save_every,
+    start = model.init(particles)
+    last = run_segments(model, start, params, dt, steps, save_every,
                         check_finite=check_finite, progress=progress, on_segment=collect,
                         diagnostics_every=diagnostics_every, devices=devices)
     return collect.run(last, float(dt), steps, save_every)
@@ -450,4 +410,4 @@ def simulate_round_trips(scheme: TransferScheme, grid: Grid, particles: Particle
     material, no walls, no gravity and dt = 0."""
     full = Params(gravity=jnp.zeros(grid.ndim, particles.x.dtype), material=MaterialParams(),
                   scheme=params if params is not None else SchemeParams())
-    return simulate(scheme, Physics("none"), Boundary("none"), grid, particles, full, 0.0, steps, save_every)
+    return simulate(Model(scheme, grid), particles, full, 0.0, steps, save_every)

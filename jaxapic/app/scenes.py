@@ -15,7 +15,7 @@ grid's extent, so every scene fits any grid.
     drop           a liquid ball (disk) falling into a pool
     sloshing_tank  a pool whose surface starts in its first sloshing mode, h = depth + A cos(pi x / L)
     vibrating_bar  a bar along x fixed at its left end, moving in its first axial mode
-    file           particles read from an initial-state HDF5 file (see ``io.read_initial_state``)
+    file           particles read from an initial-state HDF5 file (see ``runfiles.read_initial_state``)
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .grid import Grid
-from .io import read_initial_state
-from .kernels import Kernel, inside_bounds, stencil_inside
+from ..grid import Grid
+from ..kernels import Kernel, inside_bounds, stencil_inside
+from ..particles import Particles, make_particles, sample_ball, sample_box
+from ..rotation import skew
 from .options import ConfigError, Option
-from .particles import Particles, make_particles, sample_ball, sample_box
-from .rotation import skew
+from .runfiles import read_initial_state
 
 _FILL = {
     "density": Option(1.0, "float", "mass per unit volume (particle mass = density x volume)",
@@ -311,8 +311,10 @@ def check_initial_state(particles: Particles, grid: Grid, kernel: Kernel, source
         )
     if particles.num == 0:
         raise ConfigError(f"{source}: no particles (the scene is empty on this grid)")
-    for name in ("x", "v", "mass", "volume", "C", "F"):
-        bad = ~np.isfinite(np.asarray(getattr(particles, name)))
+    fields = {name: getattr(particles, name) for name in ("x", "v", "mass", "volume", "C", "F")}
+    fields.update({f"internal[{k!r}]": a for k, a in particles.internal.items()})
+    for name, a in fields.items():
+        bad = ~np.isfinite(np.asarray(a))
         if bad.any():
             raise ConfigError(f"{source}: particles.{name} has {int(bad.sum())} non-finite values")
     inside = np.asarray(stencil_inside(particles.x, grid, kernel))

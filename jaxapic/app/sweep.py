@@ -22,14 +22,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import __version__
+from .. import __version__
+from ..diagnostics import momentum_scales, total_energy
+from ..loop import BatchCollector, first_failure, run_segments
+from .build import Experiment, build, check_memory
 from .config import load_config, parse_override, to_toml
-from .diagnostics import momentum_scales, total_energy
-from .experiment import Experiment, build, check_memory
-from .io import save_figure, write_csv, write_run
 from .options import ConfigError
-from .plotting import record_axis
-from .simulate import BatchCollector, first_failure, run_segments
+from .plotting import plot_sweep_summary
+from .reports import write_csv
+from .runfiles import write_run
 
 
 def split_values(text: str) -> list[str]:
@@ -80,7 +81,7 @@ def plan(config_path, overrides: list[str], overs: list[str]):
 def _signature(exp: Experiment):
     leaves = jax.tree.leaves((exp.particles, exp.params))
     t = exp.config.time
-    return (exp.scheme, exp.physics, exp.boundary, exp.grid, t.steps, t.save_every, t.diagnostics_every,
+    return (exp.model, t.steps, t.save_every, t.diagnostics_every,
             tuple((a.shape, a.dtype) for a in map(jnp.asarray, leaves)))
 
 
@@ -108,8 +109,8 @@ def run_batch(exps: list[Experiment], progress: bool = False):
         sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         states, params, dts = jax.device_put((states, params, dts), sharding)
     collect = BatchCollector(n)
-    last = run_segments(first.scheme, first.physics, first.boundary, first.grid, states, params, dts, steps,
-                        save_every, batched=True, check_finite=False, progress=progress, on_segment=collect,
+    last = run_segments(first.model, states, params, dts, steps, save_every, batched=True, check_finite=False,
+                        progress=progress, on_segment=collect,
                         diagnostics_every=first.config.time.diagnostics_every)
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
     return [c.run(take(last, i), exps[i].dt, steps, save_every) for i, c in enumerate(collect.runs)]
@@ -178,37 +179,7 @@ def run_sweep(config_path, overrides: list[str], overs: list[str], out_dir, log:
         name = runs[indices[0]][1].scheme.name
         log(f"  batch of {len(indices)} ({name}): {seconds:.2f} s, compile included")
     write_csv(out / "summary.csv", rows)
-    _plot_summary(rows, curves, out / "summary.png")
+    plot_sweep_summary(rows, curves, out / "summary.png")
     written = sum(not row["non-finite"] for row in rows)
     log(f"wrote {written} runs to {out}/run_*.h5, {out / 'summary.csv'} and {out / 'summary.png'}")
     return rows
-
-
-def _plot_summary(rows, curves, path: Path):
-    """Energy and angular momentum of every run; runs that went non-finite are left out."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_E, ax_L) = plt.subplots(1, 2, figsize=(13, 4.2))
-    axis = "time"
-    swept = [k for k in rows[0] if "." in k]
-    colours = plt.get_cmap("tab20" if len(rows) <= 20 else "viridis")(np.linspace(0, 1, len(rows)))
-    for row, d, colour in zip(rows, curves, colours, strict=True):
-        if row["non-finite"]:
-            continue
-        label = ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in swept)
-        E = total_energy(d)
-        t, axis = record_axis(d)
-        ax_E.plot(t, E / E[0] if E[0] != 0 else E, label=label, color=colour)
-        L = d["angular_momentum"]
-        ax_L.plot(t, L if L.ndim == 1 else np.linalg.norm(L, axis=-1), color=colour)
-    ax_E.set_title("total energy E / E(0)")
-    ax_L.set_title("angular momentum about the origin (3D: |L|)")
-    for ax in (ax_E, ax_L):
-        ax.set_xlabel(axis)
-        ax.grid(alpha=0.3)
-    fig.legend(loc="center right", fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0, 0.74, 1))
-    save_figure(fig, path)
