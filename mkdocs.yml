@@ -30,9 +30,7 @@ plugins:
   - mkdocstrings:
       handlers:
         python:
-          # jaxapic/ too: jaxapic/physics/ has no __init__.py, so griffe finds it only as the
-          # top-level namespace package `physics` (docs/api.md)
-          paths: [., jaxapic]
+          paths: [.]
           options:
             docstring_style: google
             show_source: false

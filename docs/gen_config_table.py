@@ -1,4 +1,4 @@
-"""Write the config key table of docs/config.md from `jaxapic.config.describe()`.
+"""Write the config key table of docs/config.md from `jaxapic.app.config.describe()`.
 
     python docs/gen_config_table.py           rewrite the table between the markers in place
     python docs/gen_config_table.py --check   exit 1, changing nothing, if the table is stale
@@ -32,7 +32,7 @@ def with_table(text: str, table: str) -> str:
 
 
 def main(argv: list[str]) -> int:
-    from jaxapic.config import describe
+    from jaxapic.app.config import describe
 
     text = PAGE.read_text()
     new = with_table(text, describe())
