@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 
 from jaxapic.materials import MATERIALS, Material, lame_parameters
-from jaxapic.rotation import determinant
+from jaxapic.materials.fixed_corotated import elastic_wave_speed
 from jaxapic.schemes import SCHEMES, TransferScheme
 
 
@@ -33,11 +33,10 @@ class ToyStVenantKirchhoff(Material):
     def energy_density(self, F, J, params, internal=None):
         mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
         E = 0.5 * (F.T @ F - jnp.eye(F.shape[-1], dtype=F.dtype))
-        return mu * jnp.sum(E * E) + 0.5 * lam * jnp.trace(E) ** 2 + 0 * determinant(F)
+        return mu * jnp.sum(E * E) + 0.5 * lam * jnp.trace(E) ** 2
 
     def wave_speed(self, params, density):
-        mu, lam = lame_parameters(params.youngs_modulus, params.poisson_ratio)
-        return ((lam + 2 * mu) / density) ** 0.5
+        return elastic_wave_speed(params, density)
 
 
 SCHEMES[ToyPIC.name] = ToyPIC
