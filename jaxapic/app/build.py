@@ -141,9 +141,12 @@ def model_of(config: Config) -> Model:
         tolerance = fluid.pressure_tolerance(ph.pressure_tolerance, config.precision)
         dynamics = Incompressible(ph.advection, tolerance, ph.pressure_max_iterations)
         return Model(scheme, grid, None, dynamics, walls)
-    material = {"none": None, "fluid_wc": WeaklyCompressibleFluid()}.get(ph.model)
     if ph.model == "elastic":
         material = MATERIALS[ph.material]()
+    elif ph.model == "fluid_wc":
+        material = WeaklyCompressibleFluid()
+    else:  # "none"
+        material = None
     return Model(scheme, grid, material, Collocated(), walls)
 
 
