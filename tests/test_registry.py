@@ -4,9 +4,11 @@ line, and every shared property test then runs on it with no other change.
 `toy_registry.py` registers a scheme (`toy_pic`) and a material (`toy_stvk`) as a contributor would;
 pytest collects the property-test files with it loaded, and every test that runs for all the
 registered schemes (materials) must also run for the new one. (Tests of what only some schemes
-have, such as APIC's exact angular momentum, are parametrized over those by name.)
+have, such as APIC's exact angular momentum, are parametrized over those by name.) The toy
+scheme's own traced parameter, declared in its file, must reach the config, `build` and gradients.
 """
 
+import json
 import os
 import re
 import subprocess
@@ -66,3 +68,49 @@ def test_the_check_sees_a_test_that_skips_the_registry():
     ids = ["t.py::test_a[pic-2d]", "t.py::test_a[toy_pic-2d]", "t.py::test_b[pic]"]
     assert functions_run_for(ids, "pic") - functions_run_for(ids, "toy_pic") == {"t.py::test_b"}
     assert functions_run_for(["t.py::test_c[rpic]"], "pic") == set()
+
+
+TOY_RUN = """
+import json
+import jax
+jax.config.update("jax_enable_x64", True)
+import toy_registry  # registers toy_pic and its parameter scheme.toy_gain before the config layer loads
+from jaxapic.app.build import build
+from jaxapic.app.config import describe, load_config
+from jaxapic.app.grad import initial_values, objective_function, traced_keys
+from jaxapic.app.options import ConfigError
+
+base = ["time.steps=3", "time.dt=0.001", "grid.shape=[24,24]", "grid.dx=0.0416667", "devices=1"]
+exp = build(load_config(None, base + ['scheme.name="toy_pic"', "scheme.toy_gain=2.0"]))
+f = objective_function(exp, ["scheme.toy_gain"], "final_kinetic_energy")
+value, grad = jax.value_and_grad(f)(initial_values(exp, ["scheme.toy_gain"]))
+pic = build(load_config(None, base + ['scheme.name="pic"']))
+try:
+    load_config(None, base + ['scheme.name="pic"', "scheme.toy_gain=2.0"])
+    refused = ""
+except ConfigError as err:
+    refused = str(err)
+print(json.dumps({"gain": float(exp.params.scheme.toy_gain), "keys": traced_keys(exp),
+                  "pic_keys": traced_keys(pic), "ke": float(value), "dke": float(grad["scheme.toy_gain"]),
+                  "pic_ke": float(pic.run().diagnostics["kinetic_energy"][-1]),
+                  "toy_ke": float(exp.run().diagnostics["kinetic_energy"][-1]),
+                  "refused": refused, "described": "scheme.toy_gain" in describe()}))
+"""
+
+
+def test_a_new_schemes_own_parameter_reaches_config_build_and_gradients():
+    """The toy's `toy_gain`, declared in its file only, is a config key of that scheme (refused for
+    another), set by `build`, listed by `traced_keys` and differentiable; the toy runs the loop."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", TOY_RUN], capture_output=True, text=True, env=env,
+                         cwd=TESTS.parent, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["gain"] == 2.0 and got["described"]
+    assert "scheme.toy_gain" in got["keys"] and "scheme.toy_gain" not in got["pic_keys"]
+    assert "scheme.toy_gain = 2.0: a parameter of scheme.name = 'toy_pic', not of \"pic\"" in got["refused"]
+    # G2P scales every velocity by the gain each step: with gain 2 the kinetic energy grows, and
+    # d KE / d gain > 0 (a gain of 1 is PIC)
+    assert got["toy_ke"] > 4 * got["pic_ke"] > 0
+    assert abs(got["ke"] - got["toy_ke"]) <= 1e-12 * got["toy_ke"]  # the objective is the file's number
+    assert got["dke"] > 0

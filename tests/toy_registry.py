@@ -1,26 +1,39 @@
-"""A pytest plugin (``-p toy_registry``) that registers one new scheme and one new material the way a
-contributor would, a class each plus one registry line, for `test_registry.py` to check that every
-shared property test picks them up with no other change."""
+"""A pytest plugin (``-p toy_registry``) that registers one new scheme (with a traced parameter of its
+own) and one new material the way a contributor would, each one class (its file) plus one registry
+line, for `test_registry.py` to check that every shared property test and the config, build and
+gradient layers pick them up with no other change."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
 from jaxapic.materials import MATERIALS, Material, lame_parameters
 from jaxapic.materials.fixed_corotated import elastic_wave_speed
-from jaxapic.schemes import SCHEMES, TransferScheme
+from jaxapic.parameters import parameter
+from jaxapic.schemes import SCHEMES, SchemeParams, TransferScheme
+
+
+class ToyParams(SchemeParams):
+    """The toy's own traced parameter, declared in its file (``TransferScheme.params_type``)."""
+
+    toy_gain: Float[Array, "*batch"] | float = parameter(1.0, "scale of the toy's G2P velocity", "scheme",
+                                                         positive=True)
 
 
 @dataclass(frozen=True)
 class ToyPIC(TransferScheme):
-    """PIC written anew: the interpolated velocity, no affine part."""
+    """PIC written anew, its G2P velocity scaled by `toy_gain` (1: exactly PIC)."""
 
     name = "toy_pic"
+    params_type = ToyParams
 
     def g2p_velocity(self, particles, sample, params):
-        return sample.velocity(), jnp.zeros_like(particles.C)
+        # the shared property tests hand every scheme the base SchemeParams: there the gain is 1
+        gain = jnp.asarray(getattr(params, "toy_gain", 1.0), particles.v.dtype)
+        return gain * sample.velocity(), jnp.zeros_like(particles.C)
 
 
 @dataclass(frozen=True)

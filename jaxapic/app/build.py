@@ -20,7 +20,7 @@ from ..dynamics import Collocated, Incompressible, particle_bounds, wall_thickne
 from ..grid import Grid
 from ..loop import Run, frame_steps, simulate
 from ..mac import MACGrid
-from ..materials import MATERIALS, WeaklyCompressibleFluid
+from ..materials import MATERIALS, MaterialParams, WeaklyCompressibleFluid
 from ..model import Model
 from ..particles import Particles
 from ..physics import fluid
@@ -28,7 +28,7 @@ from ..physics.boundary import Boundary
 from ..physics.stability import CFL_LIMIT, cfl_number, free_fall_speed
 from ..schemes import TransferScheme, make_scheme
 from ..state import Params, State
-from .config import PARAMETER_LEAVES, Config
+from .config import PARAMETER_LEAVES, PARAMETERS, Config, holds
 from .memory import check_fits, run_bytes
 from .options import ConfigError
 from .scenes import build_scene, check_initial_state
@@ -116,12 +116,16 @@ def check_inside_walls(particles: Particles, grid: Grid, scheme: TransferScheme,
         )
 
 
-def make_params(config: Config, dtype) -> Params:
-    """The traced parameters a config sets: every declared parameter (``config.PARAMETERS``) from its
-    key, as an array of `dtype` (a vector one left to its default, None, as zeros)."""
+def make_params(config: Config, model: Model, dtype) -> Params:
+    """The traced parameters a config sets for `model`: the parameter pytrees of its stages
+    (``params_type``), every declared parameter they hold (``config.PARAMETERS``) from its key, as an
+    array of `dtype` (a vector one left to its default, None, as zeros)."""
     ndim = len(config.grid.shape)
-    params = Params(gravity=jnp.zeros(ndim, dtype))
+    material = MaterialParams if model.material is None else model.material.params_type
+    params = Params(gravity=jnp.zeros(ndim, dtype), material=material(), scheme=model.scheme.params_type())
     for key, leaf in PARAMETER_LEAVES.items():
+        if not holds(params, PARAMETERS[key][1]):
+            continue
         section, name = key.split(".", 1)
         value = getattr(getattr(config, section), name)
         value = jnp.zeros(ndim, dtype) if value is None else jnp.asarray(value, dtype)
@@ -195,7 +199,7 @@ def build(config: Config) -> Experiment:
     if model.dynamics.staggered:
         check_inside_walls(particles, grid, scheme, boundary, source)
         fall_speed = free_fall_speed(params_gravity(config), grid.upper - grid.lower)
-    params = make_params(config, config.precision)
+    params = make_params(config, model, config.precision)
     t = config.time
     dt = resolve_dt(t.dt, t.cfl, t.allow_unstable, model, params, particles, fall_speed)
     return Experiment(config, model, model.prepare(particles), params, dt)

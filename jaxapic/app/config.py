@@ -15,12 +15,10 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
-
 from ..dynamics import ADVECTION
 from ..grid import Grid
 from ..kernels import KERNELS
-from ..materials import material_names
+from ..materials import MATERIALS, material_names
 from ..parameters import Parameter
 from ..physics.boundary import BOUNDARY_KINDS
 from ..schemes import SCHEMES, make_scheme
@@ -60,17 +58,43 @@ def in_config_terms(message: str) -> str:
     return message
 
 
-def declared_parameters(cls=Params, path: tuple = ()) -> dict[str, tuple[Parameter, tuple]]:
+def stage_parameter_types() -> dict[str, list[type]]:
+    """{field of `Params`: the parameter pytrees of every registered stage that fills it}."""
+    unique = lambda types: list(dict.fromkeys(types))  # noqa: E731
+    return {"scheme": unique(s.params_type for s in SCHEMES.values()),
+            "material": unique(m.params_type for m in MATERIALS.values())}
+
+
+def declared_parameters() -> dict[str, tuple[Parameter, tuple]]:
     """{config key: (its Parameter, its path of field names in `Params`)} of every traced parameter
-    a stage declares (``jaxapic.parameters``), in declaration order."""
+    that `Params` or a registered stage declares (``jaxapic.parameters``), in declaration order. A
+    subclass's inherited fields are the same declaration; two different ones of a key are an error."""
     out = {}
-    for field in dataclasses.fields(cls):
-        if "parameter" in field.metadata:
-            spec = field.metadata["parameter"]
-            out[f"{spec.section}.{field.name}"] = (spec, (*path, field.name))
-        elif isinstance(field.default, eqx.Module):
-            out.update(declared_parameters(type(field.default), (*path, field.name)))
+
+    def add(cls, path: tuple):
+        for field in dataclasses.fields(cls):
+            if "parameter" in field.metadata:
+                spec = field.metadata["parameter"]
+                key = f"{spec.section}.{field.name}"
+                if key in out and out[key][0] != spec:
+                    raise TypeError(f"{key} is declared twice ({cls.__name__} and another stage): declare it "
+                                    "once, on a shared parameter class")
+                out[key] = (spec, (*path, field.name))
+
+    add(Params, ())
+    for name, types in stage_parameter_types().items():
+        for cls in types:
+            add(cls, (name,))
     return out
+
+
+def holds(params, path: tuple) -> bool:
+    """Whether the `Params` pytree `params` has the leaf at `path` (its stages declare it)."""
+    for name in path:
+        if not hasattr(params, name):
+            return False
+        params = getattr(params, name)
+    return True
 
 
 PARAMETERS = declared_parameters()
@@ -204,6 +228,7 @@ def parse_config(raw: dict) -> Config:
     values = {"grid": grid_values}
     for section in ("scheme", "time", "physics", "boundary"):
         values[section] = check_table(section, raw.get(section, {}), SECTIONS[section], ndim)
+    check_scheme_parameters(values["scheme"]["name"], raw.get("scheme", {}))
     if values["physics"]["model"] == "incompressible":
         name, walls = values["scheme"]["name"], values["boundary"]["kind"]
         if name not in INCOMPRESSIBLE_SCHEMES:
@@ -240,6 +265,19 @@ def parse_config(raw: dict) -> Config:
         boundary=BoundaryConfig(**values["boundary"]),
         scene=SceneConfig(kind, params),
     )
+
+
+def check_scheme_parameters(name: str, table: dict) -> None:
+    """A ``scheme.<key>`` that only some schemes declare (their ``params_type``) is an error when given
+    for another scheme."""
+    def fields(scheme):
+        return {f.name for f in dataclasses.fields(scheme.params_type)}
+
+    for key in table:
+        if f"scheme.{key}" in PARAMETERS and key not in fields(SCHEMES[name]):
+            owners = [n for n, s in SCHEMES.items() if key in fields(s)]
+            raise ConfigError(f'scheme.{key} = {table[key]!r}: a parameter of scheme.name = '
+                              f'{", ".join(map(repr, owners))}, not of "{name}"')
 
 
 def diagnostics_every(time: dict) -> int:

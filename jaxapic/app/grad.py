@@ -23,7 +23,7 @@ import numpy as np
 from ..gradients import OBJECTIVES, central_differences, locate_non_finite, relative_error, run_objective
 from ..loop import NonFiniteError
 from .build import Experiment
-from .config import PARAMETER_LEAVES, SECTIONS
+from .config import PARAMETER_LEAVES, PARAMETERS, SECTIONS, holds
 from .options import ConfigError
 from .scenes import SCENES, build_scene, traced_value
 
@@ -31,8 +31,10 @@ PARAM_KEYS = PARAMETER_LEAVES  # config key -> the Params leaf it sets (generate
 
 
 def traced_keys(exp: Experiment) -> list[str]:
-    """Config keys of this experiment a gradient can be taken with respect to."""
-    keys = [f"{s}.{k}" for s, opts in SECTIONS.items() for k, o in opts.items() if o.traced]
+    """Config keys of this experiment a gradient can be taken with respect to (the declared parameters
+    only where its stages hold them)."""
+    keys = [f"{s}.{k}" for s, opts in SECTIONS.items() for k, o in opts.items() if o.traced
+            and (f"{s}.{k}" not in PARAMETERS or holds(exp.params, PARAMETERS[f"{s}.{k}"][1]))]
     scene = exp.config.scene.kind
     if scene != "file":
         keys += [f"scene.{k}" for k, o in SCENES[scene].options.items() if o.traced]

@@ -7,7 +7,8 @@ J dpsi/dJ I for a material that reads the volume ratio J alone (``tracks = "J"``
 
 A new material is one file: a final frozen dataclass subclassing `Material`, and one line in
 ``materials/__init__.py``'s registry. Its traced constants are fields of `MaterialParams`, each
-declared once with ``parameters.parameter``.
+declared once with ``parameters.parameter`` (a material with constants of its own declares them on a
+subclass of `MaterialParams` in its file, its ``params_type``).
 """
 
 from __future__ import annotations
@@ -58,11 +59,14 @@ class Material(ABC):
         kind: "elastic" (a solid; the ``physics.material`` choices) or "fluid".
         tracks: which particle field the energy reads, "F" or "J" (then J is integrated as
             J <- (1 + dt tr grad v) J instead of det F).
+        params_type: the pytree of its traced constants: `MaterialParams`, or a subclass declared in
+            the material's own file that adds `parameters.parameter` fields.
     """
 
     name: ClassVar[str]
     kind: ClassVar[Literal["elastic", "fluid"]]
     tracks: ClassVar[Literal["F", "J"]] = "F"
+    params_type: ClassVar[type[MaterialParams]] = MaterialParams
 
     @abstractmethod
     def energy_density(self, F: Float[Array, "d d"], J: Float[ArrayLike, ""], params: MaterialParams,

@@ -181,7 +181,7 @@ class TransferScheme(ABC):
 
     A new scheme is one file: a frozen dataclass subclassing this with its `g2p_velocity` (and,
     where it moves particles its own way, `update_positions`), and one line in the registry of
-    ``schemes/__init__.py``. A traced parameter of it is a field of `SchemeParams`.
+    ``schemes/__init__.py``. Its own traced parameters go in its ``params_type``, in the same file.
 
     Class attributes:
         name: the registry name (``scheme.name`` of a config).
@@ -189,6 +189,9 @@ class TransferScheme(ABC):
             an angular velocity) or "full" (the whole affine matrix).
         force_form: how a step applies stress: "gradient" (classical MPM grid force with grad w)
             or "mls" (MLS-MPM, through the affine momentum in P2G).
+        params_type: the pytree of its traced parameters: `SchemeParams`, or a subclass declared in the
+            scheme's own file that adds `parameters.parameter` fields (each a ``scheme.<name>``
+            config key of this scheme only).
         staggered: whether it also runs on the staggered MAC grid (``dynamics.Incompressible``,
             which carries no stress).
     """
@@ -198,6 +201,7 @@ class TransferScheme(ABC):
     affine: ClassVar[Literal["none", "rigid", "full"]] = "none"
     force_form: ClassVar[Literal["gradient", "mls"]] = "gradient"
     staggered: ClassVar[bool] = True
+    params_type: ClassVar[type[SchemeParams]] = SchemeParams
 
     def project_affine(self, C: Float[Array, "..."], axes: tuple[int, int] = (0, 1)) -> Float[Array, "..."]:
         """The part of C this scheme represents (used on initial states and in P2G); `axes` are C's
@@ -276,7 +280,7 @@ class TransferScheme(ABC):
         `particles` already carry it (`with_moment`, ``Model.init``), so G2P keeps the
         pytree structure of its input (lax.scan carries); without it P2G falls back to m_p C_p at
         the current positions."""
-        v, C = self.g2p_velocity(particles, sample, params or SchemeParams())
+        v, C = self.g2p_velocity(particles, sample, params or self.params_type())
         carried = self.carries_moment and particles.B is not None
         return particles.replace(v=v, C=C, B=C * sample.inertia() if carried else None)
 
