@@ -25,9 +25,17 @@ SCHEME_FILES = ["test_transfers.py", "test_angular_momentum.py"]
 MATERIAL_FILES = ["test_materials.py"]
 
 
+def plugin_env() -> dict:
+    """The environment of a subprocess that imports the plugin: tests/ on the path, and without the
+    xdist run id, so that the subprocess's pytest session does not share (and at its end delete) the
+    compilation cache of this run (conftest.py)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_XDIST_TESTRUNUID"}
+    return {**env, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+
+
 @pytest.fixture(scope="module")
 def collected() -> list[str]:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    env = plugin_env()
     files = [str(TESTS / f) for f in SCHEME_FILES + MATERIAL_FILES]
     out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "toy_registry",
                           "-p", "no:cacheprovider", "-m", "", *files],
@@ -101,7 +109,7 @@ print(json.dumps({"gain": float(exp.params.scheme.toy_gain), "keys": traced_keys
 def test_a_new_schemes_own_parameter_reaches_config_build_and_gradients():
     """The toy's `toy_gain`, declared in its file only, is a config key of that scheme (refused for
     another), set by `build`, listed by `traced_keys` and differentiable; the toy runs the loop."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    env = plugin_env()
     out = subprocess.run([sys.executable, "-c", TOY_RUN], capture_output=True, text=True, env=env,
                          cwd=TESTS.parent, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
