@@ -27,8 +27,6 @@ from .config import PARAMETER_LEAVES, PARAMETERS, SECTIONS, holds
 from .options import ConfigError
 from .scenes import SCENES, build_scene, traced_value
 
-PARAM_KEYS = PARAMETER_LEAVES  # config key -> the Params leaf it sets (generated from the declarations)
-
 
 def traced_keys(exp: Experiment) -> list[str]:
     """Config keys of this experiment a gradient can be taken with respect to (the declared parameters
@@ -91,8 +89,8 @@ def initial_values(exp: Experiment, wrt: list[str]) -> dict:
     for key in wrt:
         if key == "time.dt":
             values[key] = jnp.asarray(exp.dt, dtype)
-        elif key in PARAM_KEYS:
-            values[key] = jnp.asarray(PARAM_KEYS[key](exp.params), dtype)
+        elif key in PARAMETER_LEAVES:
+            values[key] = jnp.asarray(PARAMETER_LEAVES[key](exp.params), dtype)
         else:
             name = key.split(".", 1)[1]
             values[key] = jnp.asarray(traced_value(exp.config.scene.kind, name, exp.config.scene.params,
@@ -113,8 +111,8 @@ def objective_function(exp: Experiment, wrt: list[str], objective, component=Non
     def f(values: dict):
         params, dt, particles = exp.params, values.get("time.dt", exp.dt), exp.particles
         for key in wrt:
-            if key in PARAM_KEYS:
-                params = _set_leaf(params, PARAM_KEYS[key], values[key])
+            if key in PARAMETER_LEAVES:
+                params = _set_leaf(params, PARAMETER_LEAVES[key], values[key])
         if scene_keys:
             scene = {**config.scene.params, **{k.split(".", 1)[1]: values[k] for k in scene_keys}}
             built = build_scene(config.scene.kind, scene, exp.grid, config.precision, config.seed)
