@@ -18,10 +18,10 @@ demo: $(STAMP)
 	$(BIN)/python experiments/scheme_comparison.py --quick --out results/demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q -m ''
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q -m ''
 
 BENCH_STAMP := $(VENV)/.installed-bench
 

@@ -15,6 +15,7 @@ gradients take a `Model`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -32,6 +33,11 @@ from .schemes import TransferScheme
 from .state import Params, State
 
 PARTICLE_AXIS = "particles"
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _initial_state(model: Model, particles: Particles) -> State:
+    return model.dynamics.initial_state(model, particles)
 
 
 @dataclass(frozen=True)
@@ -65,8 +71,9 @@ class Model:
     def init(self, particles: Particles) -> State:
         """Step 0 of `particles` (public layout, from `prepare`). Where the scheme carries
         B_p = C_p D_p (the linear kernel) and `particles` lack it, it is filled from C with D_p at
-        the current positions."""
-        return self.dynamics.initial_state(self, particles)
+        the current positions. Jitted with the model static: run op by op, its P2G compiled some
+        sixty single-op programs per particle count (half the compile time of a short run)."""
+        return _initial_state(self, particles)
 
     def step_function(self, particle_axis: str | None = None):
         """The pure ``step(state, params, dt) -> state``. `particle_axis` names the mesh axis the

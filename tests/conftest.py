@@ -24,6 +24,11 @@ from pathlib import Path
 _flags = os.environ.get("XLA_FLAGS", "")
 if not os.environ.get("JAXAPIC_TEST_XLA_OPTIMIZED") and "optimization_level" not in _flags:
     os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
+# equinox's runtime checks (diffrax's, in every run's loop) are host callbacks by default, and JAX
+# never writes a program with host callbacks to the persistent cache: "nan" makes them NaN instead
+# (no test expects them to raise), so a run compiled by one worker or process loads in the others.
+# Before equinox is imported (it reads the variable once); subprocesses inherit it.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
 
 import jax  # noqa: E402
 import typecheck  # noqa: E402  (tests/typecheck.py)
@@ -94,6 +99,44 @@ def random_cloud(seed: int, grid: jaxapic.Grid, kernel: jaxapic.Kernel, region: 
         volume=grid.dx**d / 4,
         C=rng.normal(size=(n, d, d)),
     )
+
+
+# make test runs a covering set of the scheme x kernel x dimension product of the shared fixtures below
+# (58 cases per property test, one compile each); make test-all runs all of it. Every scheme runs with
+# the quadratic kernel in 2D; in 3D the schemes whose code has a dimension-specific part (pic and apic
+# for the shared stencil and scatter, mls_mpm's constant D_p, polypic's mode basis); the linear kernel
+# (D_p varies with the position: the B_p path) with pic, rpic and apic and the cubic one with apic and
+# mls_mpm. Tests of a kernel alone (no scheme) run every kernel in 2D and the quadratic one in 3D.
+CORE_SCHEME_CASES = ({(name, "quadratic", 2) for name in jaxapic.SCHEMES}
+                     | {(name, "quadratic", 3) for name in ("pic", "apic", "mls_mpm", "polypic")}
+                     | {("pic", "linear", 2), ("rpic", "linear", 2), ("apic", "linear", 2),
+                        ("apic", "linear", 3), ("apic", "cubic", 2), ("apic", "cubic", 3),
+                        ("mls_mpm", "cubic", 2)})
+CORE_KERNEL_CASES = {(name, 2) for name in jaxapic.KERNELS} | {("quadratic", 3)}
+
+
+def fixture_case(item) -> tuple | None:
+    """(scheme, kernel, dimension) or (kernel, dimension) of a test parametrised by the `kernel` and
+    `grid` fixtures (the scheme from the `scheme` fixture or a `name` parameter); None otherwise."""
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    if "kernel" not in params or "grid" not in params:
+        return None
+    scheme, kernel, dim = params.get("scheme", params.get("name")), params["kernel"], params["grid"]
+    return (kernel, dim) if scheme is None else (scheme, kernel, dim)
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
+def pytest_collection_modifyitems(config, items):
+    """Marks the cases outside the covering sets slow, and groups each case's tests on one
+    pytest-xdist worker (``--dist loadgroup``, the Makefile's): they share its compiled transfers
+    instead of both workers tracing and compiling them."""
+    for item in items:
+        case = fixture_case(item)
+        if case is None:
+            continue
+        if case not in (CORE_SCHEME_CASES if len(case) == 3 else CORE_KERNEL_CASES):
+            item.add_marker(pytest.mark.slow)
+        item.add_marker(pytest.mark.xdist_group("-".join(map(str, case))))
 
 
 @pytest.fixture(scope="session", params=[2, 3], ids=["2d", "3d"])

@@ -123,6 +123,12 @@ FREE_CASES = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadrati
               ("apic", "quadratic", 2), ("apic", "cubic", 2), ("rpic", "cubic", 2), ("mls_mpm", "cubic", 2),
               ("pic", "linear", 3), ("apic", "quadratic", 3), ("mls_mpm", "cubic", 3)]
 AFFINE = ("apic", "rpic", "mls_mpm")
+# make test: one case per force form and velocity update (PIC with the linear kernel, FLIP, the blend,
+# APIC, MLS-MPM) in 2D and APIC in 3D; every case in make test-all
+FREE_DEFAULT = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadratic", 2),
+                ("apic", "quadratic", 2), ("mls_mpm", "cubic", 2), ("apic", "quadratic", 3)]
+FREE_PARAMS = [pytest.param(c, id="{}-{}-{}d".format(*c), marks=() if c in FREE_DEFAULT else pytest.mark.slow)
+               for c in FREE_CASES]
 FREE_STEPS = 100
 FREE_GRAVITY = {2: (0.3, -1.0), 3: (0.3, -1.0, 0.5)}  # oblique: an axis mix-up shows
 VELOCITY_GRADIENT = {2: [[-0.3, -1.6], [2.4, 0.1]],  # spin 2, shear 0.4, compression -0.2
@@ -166,7 +172,8 @@ def free_run(scheme_name: str, kernel: str, d: int) -> dict[str, np.ndarray]:
     return {**diagnostics, "t": t, "g": gravity, "M": M, "scale": scale}
 
 
-@pytest.mark.parametrize("case", FREE_CASES, ids=lambda c: f"{c[0]}-{c[1]}-{c[2]}d")
+@pytest.mark.xdist_group("free_body")  # one worker runs each free_run once for the three tests
+@pytest.mark.parametrize("case", FREE_PARAMS)
 def test_free_body_momentum_is_p0_plus_m_g_t(case):
     """Internal forces sum to zero on the grid (sum_i grad w_ip = 0; MLS: sum_i w_ip (x_i - x_p)
     = 0) and the transfers keep momentum, so P(t) = P0 + M g t to round-off (1e-13 of the
@@ -187,20 +194,24 @@ def relative_angular_momentum_drift(r: dict) -> float:
     return float(np.max(np.linalg.norm(L - L[0], axis=-1)) / np.linalg.norm(L[0]))
 
 
-def test_spinning_disk_keeps_angular_momentum_with_affine_schemes():
+@pytest.mark.xdist_group("free_body")
+@pytest.mark.parametrize("cases", [pytest.param(FREE_DEFAULT, id="default"),
+                                   pytest.param(FREE_CASES, id="all", marks=pytest.mark.slow)])
+def test_spinning_disk_keeps_angular_momentum_with_affine_schemes(cases):
     """Affine schemes with the quadratic and cubic kernels keep the spinning, deforming elastic
     body's L to <= 1e-12 relative over 100 steps (measured <= 2.4e-14; the classical force and
     MLS-MPM's stress impulse are torque-free for a symmetric Kirchhoff stress), while PIC loses
     > 1% (measured 0.99 and 1.0 with the linear kernel in 2D and 3D); APIC with its affine term
     dropped loses 0.99."""
-    drift = {case: relative_angular_momentum_drift(free_run(*case)) for case in FREE_CASES}
+    drift = {case: relative_angular_momentum_drift(free_run(*case)) for case in cases}
     for (scheme, kernel, d), value in drift.items():
         if scheme in AFFINE:
             assert value <= 1e-12, (scheme, kernel, d, value)
-    assert drift[("pic", "linear", 2)] > 1e-2 and drift[("pic", "linear", 3)] > 1e-2, drift
+    assert all(value > 1e-2 for (scheme, _, _), value in drift.items() if scheme == "pic"), drift
 
 
-@pytest.mark.parametrize("case", FREE_CASES, ids=lambda c: f"{c[0]}-{c[1]}-{c[2]}d")
+@pytest.mark.xdist_group("free_body")  # one worker runs each free_run once for the three tests
+@pytest.mark.parametrize("case", FREE_PARAMS)
 def test_free_body_energy_budget(case):
     """E = kinetic + affine kinetic + elastic + potential, with gravity, no walls, relative to the
     initial kinetic energy K0 (the potential's datum is arbitrary). The explicit step's O(dt)
@@ -250,7 +261,8 @@ def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
     assert d["elastic_energy"].max() > 1e-3 * d["kinetic_energy"][0]  # they did collide
 
 
-@pytest.mark.parametrize("scheme", ["pic", "flip", "apic", "mls_mpm"])
+@pytest.mark.parametrize("scheme", ["flip", "apic", *(pytest.param(n, marks=pytest.mark.slow)
+                                                       for n in ("pic", "mls_mpm"))])
 def test_free_fall_accelerates_the_centre_of_mass_at_g(scheme):
     dt = 2e-4
     exp = experiment("falling_block", "boundary.kind=none", f"time.dt={dt}", "time.steps=40",
@@ -342,14 +354,16 @@ def test_auto_dt_follows_the_cfl_number():
     assert exp.dt == pytest.approx(0.4 * exp.grid.dx / (c + 0.5))
 
 
-# configs other tests already run (with their own overrides), and the slowest to compile, are
-# smoke-tested only by `make test-all`
-COVERED = {"mpm88", "colliding_disks", "dam_break", "hydrostatic_tank", "taylor_green_vortex",
-           "sloshing_tank", "dam_break_3d", "drop", "vibrating_bar", "granular_column"}
+CONFIGS = sorted(Path("configs").glob("*.toml"))
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in COVERED else p
-                                  for p in sorted(Path("configs").glob("*.toml"))], ids=lambda p: p.stem)
+# make test runs a few steps of two small scenes (every config is validated by test_config; 2D and 3D,
+# collocated and MAC runs are other tests'); every config in make test-all
+RUN_DEFAULT = {"box", "falling_block"}
+
+
+@pytest.mark.parametrize("path", [p if p.stem in RUN_DEFAULT else pytest.param(p, marks=pytest.mark.slow)
+                                  for p in CONFIGS], ids=lambda p: p.stem)
 def test_every_config_runs_a_few_steps(path):
     exp = build(load_config(path, ["time.steps=3", "time.diagnostics_every=1"]))
     run = exp.run()

@@ -36,9 +36,10 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
-# their 3D check_grads run in make test-all
-SLOW_3D = ("pic", "flip", "pic_flip", "rpic", "mls_mpm", "asflip", "tpic", "xpic", "polypic")
-CHECK_GRADS = [pytest.param(name, d, marks=[pytest.mark.slow] if d == 3 and name in SLOW_3D else [])
+# make test: one scheme per distinct derivative path in 2D (the affine P2G and classical force, the
+# MLS force, FLIP's increment, PolyPIC's modes); every scheme in 2D and 3D in make test-all
+CHECK_GRADS_DEFAULT = {("apic", 2), ("mls_mpm", 2), ("flip", 2), ("polypic", 2)}
+CHECK_GRADS = [pytest.param(name, d, marks=[] if (name, d) in CHECK_GRADS_DEFAULT else [pytest.mark.slow])
                for name in SCHEMES for d in (2, 3)]
 
 
@@ -74,12 +75,8 @@ def disks(*extra):
     return build(load_config("configs/colliding_disks.toml", [*SMALL_DISKS, *extra]))
 
 
-# pic, apic, mls_mpm and polypic (its higher modes carried through the checkpointed loop) in make test;
-# every scheme in test-all
-SLOW_RUNS = ("flip", "pic_flip", "rpic", "asflip", "tpic", "xpic")
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if n in SLOW_RUNS else [])
+# apic in make test (the schemes' own derivatives are check_grads' above); every scheme in test-all
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n == "apic" else [pytest.mark.slow])
                                   for n in SCHEMES])
 def test_whole_run_gradient_matches_central_differences(name):
     """60 steps through the impact, float64: E, the disks' velocity and dt, error < 1e-5."""
@@ -91,24 +88,24 @@ def test_whole_run_gradient_matches_central_differences(name):
     assert result.grad["physics.youngs_modulus"] != 0 and result.grad["time.dt"] != 0
 
 
-def test_checkpointing_and_forward_mode_give_the_same_gradient():
+@pytest.mark.parametrize("checkpoints", [3, pytest.param(4, marks=pytest.mark.slow),
+                                         pytest.param(12, marks=pytest.mark.slow)])
+def test_checkpointing_and_forward_mode_give_the_same_gradient(checkpoints):
+    """Reverse mode through 12 steps with `checkpoints` checkpoints (3: steps are recomputed; 12:
+    every step stored) equals forward mode, which stores nothing, to 1e-11."""
     exp = disks("scheme.name=pic_flip", "time.steps=12")
     wrt = ["scheme.flip_ratio", "physics.poisson_ratio", "physics.gravity"]
     values = initial_values(exp, wrt)
-    grads = {}
-    for label, adjoint in [("every step", diffrax.RecursiveCheckpointAdjoint(checkpoints=12)),
-                           ("4 checkpoints", diffrax.RecursiveCheckpointAdjoint(checkpoints=4))]:
-        f = objective_function(exp, wrt, "final_angular_momentum", adjoint=adjoint)
-        grads[label] = jax.grad(f)(values)
     f = objective_function(exp, wrt, "final_angular_momentum", adjoint=diffrax.ForwardMode())
-    grads["forward"] = jax.jacfwd(f)(values)
-    reference = grads.pop("every step")
-    for label, g in grads.items():
-        for key in wrt:
-            np.testing.assert_allclose(g[key], reference[key], rtol=1e-11, atol=1e-15,
-                                       err_msg=f"{label} {key}")
+    reference = jax.jacfwd(f)(values)
+    f = objective_function(exp, wrt, "final_angular_momentum",
+                           adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints))
+    g = jax.grad(f)(values)
+    for key in wrt:
+        np.testing.assert_allclose(g[key], reference[key], rtol=1e-11, atol=1e-15, err_msg=key)
 
 
+@pytest.mark.slow  # make test-all: the parameters' gradients above take the same path through the loop
 def test_gradient_with_respect_to_the_initial_particles():
     """run_objective differentiates by every particle field; check one direction of x, v, C and F."""
     exp = disks("time.steps=20")
@@ -190,10 +187,13 @@ AT_REST = [("elastic", "fixed_corotated", "slip", 1.0, 2, "apic"),
            ("fluid_wc", "fixed_corotated", "separate", 1.5, 2, "apic"),
            ("elastic", "fixed_corotated", "sticky", 1.5, 3, "mls_mpm"),
            ("elastic", "neo_hookean", "separate", 1.5, 3, "apic")]
+AT_REST_SLOW = AT_REST[3:]  # the 3D cases (about 30 s each) in make test-all
 
 
-@pytest.mark.parametrize("model, material, boundary, stretch, d, name", AT_REST,
-                         ids=[f"{m}-{mat}-{b}-F={s}I-{d}d-{n}" for m, mat, b, s, d, n in AT_REST])
+@pytest.mark.parametrize("model, material, boundary, stretch, d, name",
+                         [pytest.param(*case, id="{}-{}-{}-F={}I-{}d-{}".format(*case),
+                                       marks=[pytest.mark.slow] if case in AT_REST_SLOW else [])
+                          for case in AT_REST])
 def test_gradients_at_rest_are_finite(model, material, boundary, stretch, d, name):
     """A block at rest (F = I, or a uniform stretch: repeated singular values) resting on a wall:
     the gradient of a 10-step run by every particle field and parameter is finite, for every
@@ -232,6 +232,7 @@ def _experiment(name):
     return runpy.run_path(f"experiments/{name}.py", run_name="experiment")
 
 
+@pytest.mark.slow  # about 150 s (two workers): make test-all
 def test_inverse_youngs_modulus_converges(tmp_path):
     """The coarse bar: from E/2 to within 1% of E in at most 200 Adam iterations (measured: 35)."""
     history = _experiment("inverse_youngs_modulus")["main"](["--quick", "--out", str(tmp_path)])

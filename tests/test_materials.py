@@ -219,11 +219,16 @@ def test_stress_free_at_rest_with_finite_derivatives(name, d):
     finite: no SVD division by sigma_i - sigma_j."""
     m = MATERIALS[name]
     eye = jnp.eye(d)
-    np.testing.assert_allclose(m.kirchhoff_stress(eye, 1.0, MODERATE), 0, atol=1e-12)
+    np.testing.assert_allclose(jax.jit(m.kirchhoff_stress)(eye, 1.0, MODERATE), 0, atol=1e-12)
+
+    @jax.jit  # one compile (op by op, the 3D polar iteration took some 50 s)
+    def derivatives(F):
+        return (jax.jacfwd(lambda F: m.kirchhoff_stress(F, 1.0, MODERATE))(F),
+                jax.grad(lambda F: m.energy_density(F, 1.0, MODERATE))(F))
+
     for F in (eye, jnp.diag(jnp.array([1.2, 1.2, 0.9][:d]))):
-        dtau = jax.jacfwd(lambda F: m.kirchhoff_stress(F, 1.0, MODERATE))(F)
-        assert np.all(np.isfinite(dtau))
-        assert np.all(np.isfinite(jax.grad(lambda F: m.energy_density(F, 1.0, MODERATE))(F)))
+        dtau, dpsi = derivatives(F)
+        assert np.all(np.isfinite(dtau)) and np.all(np.isfinite(dpsi))
 
 
 @pytest.mark.parametrize("d", [2, 3])

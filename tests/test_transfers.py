@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import GRIDS
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -314,7 +315,15 @@ def test_empty_nodes_have_zero_velocity(scheme, grid, cloud, seed):
     assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(grads))
 
 
-@pytest.mark.parametrize("name", list(jaxapic.SCHEMES))
+def by_name_and_dimension(default: set):
+    """Every scheme x {2D, 3D} as (name, grid) parameters, those outside `default` slow."""
+    return [pytest.param(name, GRIDS[d], id=f"{d}d-{name}",
+                         marks=() if (name, d) in default else pytest.mark.slow)
+            for name in jaxapic.SCHEMES for d in (2, 3)]
+
+
+# op-by-op dispatch compiles every primitive (some 8 s a case): apic in make test, the rest in test-all
+@pytest.mark.parametrize("name, grid", by_name_and_dimension({("apic", 2), ("polypic", 3)}))
 def test_jit_matches_eager(name, grid, cloud):
     """p2g and g2p give the same result jitted and run op by op (quadratic kernel only: op-by-op
     dispatch compiles every primitive)."""
@@ -342,8 +351,13 @@ def batched_fn(scheme, grid):
     return once(jax.vmap(trip, (None, 0)))
 
 
-def test_vmap_over_particle_velocities(scheme, grid, cloud):
-    """p2g and g2p vmapped over a batch of 3 velocity fields equal the unbatched transfers."""
+# vmap is JAX's: one scheme per P2G path (none, the affine part, PolyPIC's modes) in make test
+@pytest.mark.parametrize("name, grid", by_name_and_dimension(
+    {(n, d) for n in ("pic", "apic", "polypic") for d in (2, 3)}))
+def test_vmap_over_particle_velocities(name, grid, cloud):
+    """p2g and g2p (quadratic kernel) vmapped over a batch of 3 velocity fields equal the unbatched
+    transfers."""
+    scheme = jaxapic.make_scheme(name, "quadratic")
     p = scheme.prepare(cloud(1, grid, scheme.kernel))
     vs = jnp.stack([p.v, -2.0 * p.v, p.v[::-1]])
     gb, qb = batched_fn(scheme, grid)(p, vs)
