@@ -393,15 +393,7 @@ def compute_results(d):
                for name in samples}
 
 
-# The Drucker-Prager cases of the module's shared program failed in one full `make test` run (library values
-# 1-4% off the transcription, its derivatives far off) while they pass alone, with -n 2 and after
-# test_materials: an order-dependent failure whose cause is not found yet. They run in `make test-all`
-# until it is (the snow and von_mises cases of the same program stay in make test).
-ORDER_DEPENDENT = pytest.mark.slow
-MATERIAL_CASES = [pytest.param(n, marks=ORDER_DEPENDENT) if n == "drucker_prager" else n for n in MATERIALS]
-
-
-@pytest.mark.parametrize("name", MATERIAL_CASES)
+@pytest.mark.parametrize("name", MATERIALS)
 def test_return_mapping_stress_and_energy_match_the_transcriptions(results, name):
     """F after the return mapping and the new internal state to 1e-12, the stress and the energy to
     1e-12 relative, for every sample; every case of the return mapping is among them."""
@@ -429,7 +421,7 @@ def test_return_mapping_stress_and_energy_match_the_transcriptions(results, name
         assert {von_mises_reference(*s)[2] for s in samples} == {True, False}
 
 
-@pytest.mark.parametrize("name", MATERIAL_CASES)
+@pytest.mark.parametrize("name", MATERIALS)
 def test_inside_the_yield_surface_F_is_unchanged(results, name):
     """Samples in the elastic region come back as they went in (to round-off), their state too."""
     d, out = results
@@ -445,7 +437,6 @@ def test_inside_the_yield_surface_F_is_unchanged(results, name):
         np.testing.assert_allclose(state[i], samples[i][1], rtol=0, atol=1e-13)
 
 
-@ORDER_DEPENDENT
 @pytest.mark.parametrize("results", [2], indirect=True, ids=["2d"])
 @pytest.mark.parametrize("direction", DIRECTIONS)
 def test_derivatives_match_central_differences(results, direction):
