@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import runpy
 import subprocess
 import sys
@@ -42,8 +43,10 @@ FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88"
         "schemes": (8192, 128, 100), "scheme_names": tuple(SCHEMES), "kernels": tuple(KERNELS),
         "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)], "peer_steps": 200,
         "trajectory_steps": 1000}
+# --tiny: one program, compiled once: the sizes case is the schemes table's one case (mls_mpm, the
+# mpm88 scheme), which loads the subprocess's compile from the tests' persistent cache (in_subprocess)
 TINY = {"sizes": [("mpm88", 256, 16, 2)], "schemes": (256, 16, 2),
-        "scheme_names": ("pic", "mls_mpm"), "kernels": ("quadratic",), "gradient": (256, 16, 4),
+        "scheme_names": ("mls_mpm",), "kernels": ("quadratic",), "gradient": (256, 16, 4),
         "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
 CONFIGS = {"mpm88": ("configs/mpm88.toml", mpm88), "elastic block 3D": ("configs/falling_block.toml",
                                                                         elastic_block_3d)}
@@ -55,8 +58,20 @@ def rate(s: dict, digits: int = 1) -> str:
 
 
 def in_subprocess(code: str) -> dict | list:
-    """Run python code that prints one JSON line (its last line of output) in a fresh process."""
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    """Run python code that prints one JSON line (its last line of output) in a fresh process.
+
+    Where this process has a persistent compilation cache (the tests'), the child shares it and gets
+    this process's device count (a cache key holds the device count; XLA's host device count flag
+    does not): a program the child compiles, this process then loads, and the other way round."""
+    env = dict(os.environ)
+    if jax.config.jax_compilation_cache_dir:
+        env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+                   XLA_FLAGS=f"{env.get('XLA_FLAGS', '')} "
+                             f"--xla_force_host_platform_device_count={jax.device_count()}".strip())
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                         env=env).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -91,11 +106,13 @@ def schemes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
     rows = []
     for (name, kernel), r in results.items():
         s = r["steps_per_s"]
-        vs_pic = results["pic", kernel]["steps_per_s"]["median"] / s["median"]
-        cubic = ""
-        if kernel == "cubic":
+        # each ratio where its reference ran (--tiny runs one case)
+        vs_pic = cubic = ""
+        if ("pic", kernel) in results:
+            vs_pic = f"{results['pic', kernel]['steps_per_s']['median'] / s['median']:.2f}"
+        if kernel == "cubic" and (name, "quadratic") in results:
             cubic = f"{results[name, 'quadratic']['steps_per_s']['median'] / s['median']:.2f}"
-        rows.append([name, kernel, rate(s), f"{r['compile_s']:.2f}", f"{vs_pic:.2f}", cubic])
+        rows.append([name, kernel, rate(s), f"{r['compile_s']:.2f}", vs_pic, cubic])
     header = ["scheme", "kernel", "steps/s, median (min, max)", "compile s", "step time / pic's",
               "step time / quadratic's"]
     return markdown_table(header, rows, left=2), list(results.values())

@@ -10,8 +10,9 @@ time.
 
     python experiments/scheme_comparison.py --out results/scheme_comparison [--quick]
 
-``--steps``, ``--schemes`` and ``--scenes`` shorten or narrow the comparison (the test suite's smoke
-run uses them).
+``--steps``, ``--schemes`` and ``--scenes`` shorten or narrow the comparison; ``--tiny`` runs every
+scene on a 16^2 grid (mpm88: 256 particles), 20 steps with frames every 5 (the test suite's smoke
+run; tests/test_plotting.py runs the same spinning disk, so the two share their compiled programs).
 """
 
 from __future__ import annotations
@@ -44,12 +45,19 @@ SCENES = {
     "mpm88": "configs/mpm88.toml",
 }
 QUICK = {"colliding_disks": 1000, "spinning_disk": 400, "mpm88": 800}  # past impact
+# --tiny: the scenes on 16^2 grids (mpm88: 256 particles of volume (dx / 2)^2, dt in proportion to dx)
+TINY_GRID = ["grid.shape=[16,16]", "grid.dx=0.0625"]
+TINY = {"colliding_disks": TINY_GRID, "spinning_disk": TINY_GRID,
+        "mpm88": [*TINY_GRID, "scene.count=256", "scene.particle_volume=0.0009765625", "time.dt=0.0016"]}
+TINY_STEPS, TINY_SAVE_EVERY = 20, 5
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/scheme_comparison", help="output folder")
     parser.add_argument("--quick", action="store_true", help="fewer steps (the make demo run)")
+    parser.add_argument("--tiny", action="store_true",
+                        help=f"16^2 grids, {TINY_STEPS} steps, frames every {TINY_SAVE_EVERY} (smoke run)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--steps", type=int, help="steps of every scene (overrides --quick)")
     parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated scheme names")
@@ -64,8 +72,9 @@ def main(argv=None):
 
     rows = []
     for scene, path in scenes.items():
-        steps = args.steps or (QUICK[scene] if args.quick else None)
-        overrides = [f"time.steps={steps}"] if steps else []
+        steps = args.steps or (TINY_STEPS if args.tiny else QUICK[scene] if args.quick else None)
+        overrides = [*TINY[scene], f"time.save_every={TINY_SAVE_EVERY}"] if args.tiny else []
+        overrides += [f"time.steps={steps}"] if steps else []
         folder = out / scene
         summary = run_sweep(path, overrides, ["scheme.name=" + ",".join(schemes)], folder,
                             log=lambda *_: None, progress=not args.quiet)

@@ -49,7 +49,7 @@ def round_trip_jacobian(name: str, grid: Grid, particles, flip_ratio=0.97) -> np
         return jnp.concatenate([out.v.reshape(-1), out.C.reshape(-1)])
 
     z0 = jnp.concatenate([p.v.reshape(-1), p.C.reshape(-1)])
-    return np.asarray(jax.jacfwd(trip)(z0))
+    return np.asarray(jax.jit(jax.jacfwd(trip))(z0))  # one compile (op by op: hundreds)
 
 
 def main(argv=None):

@@ -5,6 +5,8 @@ import sys
 
 import pytest
 
+from jaxapic import KERNELS, SCHEMES
+
 
 @pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
 def test_transfer_throughput_runs(monkeypatch, capsys):
@@ -12,7 +14,8 @@ def test_transfer_throughput_runs(monkeypatch, capsys):
                                       "--precision", "float64"])
     runpy.run_path("benchmarks/transfer_throughput.py", run_name="__main__")
     out = capsys.readouterr().out
-    assert out.count("\n") == 2 + 5 * 3  # header lines + 5 schemes x 3 kernels
+    # header lines + every scheme but mls_mpm (its round trip is APIC's) x every kernel
+    assert out.count("\n") == 2 + (len(SCHEMES) - 1) * len(KERNELS)
 
 
 @pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
@@ -23,6 +26,7 @@ def test_loop_overhead_runs(capsys):
     assert "diffrax / scan = " in capsys.readouterr().out
 
 
+@pytest.mark.slow  # make test-all: make test keeps the make bench suite's smoke (below)
 def test_gradient_cost_runs(capsys):
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "4", "--checkpoints", "2", "--repeats", "1",
@@ -40,7 +44,8 @@ def test_fluid_step_runs(capsys):
 
 
 def test_benchmark_suite_runs_at_toy_sizes(tmp_path, capsys):
-    """`make bench` without the peers (CI has no Taichi / Warp), at toy sizes; nothing is timed."""
+    """`make bench` without the peers (CI has no Taichi / Warp), at toy sizes; nothing is timed. Its
+    one program compiles once: the sizes case in a subprocess, the schemes case loads it."""
     from benchmarks.__main__ import main
 
     out = tmp_path / "results.md"
@@ -49,9 +54,38 @@ def test_benchmark_suite_runs_at_toy_sizes(tmp_path, capsys):
     assert text == "\n".join(lines) + "\n"
     for heading in ("## Sizes", "## Schemes x kernels"):
         assert heading in text
-    assert text.count("| mls_mpm |") == 1 and text.count("| pic |") == 1 and "elastic block 3D" not in text
+    assert text.count("| mpm88 | 256 | 16×16 | 2 |") == 1 and "elastic block 3D" not in text
+    assert text.count("| mls_mpm | quadratic |") == 1 and "| pic |" not in text
 
 
+def test_schemes_table_ratios(monkeypatch):
+    """The schemes table's ratios (to pic's step time, cubic to quadratic), with made-up rates in
+    place of the timed runs: mls_mpm skips the linear kernel, a ratio without its reference is blank."""
+    import benchmarks.__main__ as bench
+
+    rates = {("pic", "linear"): 120.0, ("pic", "quadratic"): 100.0, ("mls_mpm", "quadratic"): 50.0,
+             ("pic", "cubic"): 80.0, ("mls_mpm", "cubic"): 20.0}
+
+    def fake_case(config, overrides, steps, repeats):
+        name, kernel = (o.split("=")[1] for o in overrides
+                        if o.startswith(("scheme.name=", "scheme.kernel=")))
+        r = rates[name, kernel]
+        return {"steps_per_s": {"median": r, "min": r / 2, "max": r}, "compile_s": 1.5}
+
+    monkeypatch.setattr(bench, "time_case", fake_case)
+    plan = {"schemes": (256, 16, 2), "scheme_names": ("pic", "mls_mpm"),
+            "kernels": ("linear", "quadratic", "cubic")}
+    lines, results = bench.schemes_table(plan, 1)
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    assert [(r[0], r[1], r[4], r[5]) for r in rows] == [
+        ("pic", "linear", "1.00", ""), ("pic", "quadratic", "1.00", ""), ("mls_mpm", "quadratic", "2.00", ""),
+        ("pic", "cubic", "1.00", "1.25"), ("mls_mpm", "cubic", "4.00", "2.50")]
+    assert rows[0][2] == "120.0 (60.0, 120.0)" and rows[0][3] == "1.50" and len(results) == 5
+    lines, _ = bench.schemes_table({**plan, "scheme_names": ("mls_mpm",), "kernels": ("cubic",)}, 1)
+    assert [c.strip() for c in lines[2].strip("|").split("|")][4:] == ["", ""]
+
+
+@pytest.mark.slow  # make test-all: make test keeps the make bench suite's smoke (above)
 def test_profile_step_ranks_the_ops(capsys):
     per_step, stages = runpy.run_path("benchmarks/profile_step.py", run_name="bench")["main"](
         ["--particles", "64", "--cells", "16", "--steps", "1", "--top", "3"])

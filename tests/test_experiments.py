@@ -7,22 +7,38 @@ import runpy
 import numpy as np
 import pytest
 
+from jaxapic import SCHEMES
+
 
 def experiment(name):
     return runpy.run_path(f"experiments/{name}.py", run_name="experiment")["main"]
 
 
+@pytest.mark.xdist_group("spinning16")  # the worker of test_plotting.py's runs (make test's --dist loadgroup)
 def test_scheme_comparison_the_make_demo_script(tmp_path):
+    """--tiny: the spinning disk on 16^2 for 20 steps, the programs tests/test_plotting.py shares."""
     rows = experiment("scheme_comparison")(
-        ["--out", str(tmp_path), "--steps", "4", "--schemes", "pic,apic", "--scenes", "spinning_disk",
-         "--quiet"])
+        ["--out", str(tmp_path), "--tiny", "--schemes", "pic,apic", "--scenes", "spinning_disk", "--quiet"])
     assert [(r["scene"], r["scheme"]) for r in rows] == [("spinning_disk", "pic"), ("spinning_disk", "apic")]
-    assert all(r["steps"] == 4 and np.isfinite(r["final/initial energy"]) for r in rows)
+    assert all(r["steps"] == 20 and np.isfinite(r["final/initial energy"]) for r in rows)
     spinning = {r["scheme"]: r["angular momentum drift"] for r in rows if r["scene"] == "spinning_disk"}
     assert spinning["apic"] < 1e-12 < spinning["pic"]  # APIC keeps L exactly, PIC loses some each step
     for name in ("spinning_disk.png", "scheme_comparison.md", "scheme_comparison.csv",
                  "spinning_disk/summary.csv", "spinning_disk/run_0001.h5"):
         assert (tmp_path / name).exists(), name
+
+
+@pytest.mark.slow  # make test-all: ten compiled runs; make test runs pic and apic (above)
+def test_scheme_comparison_runs_every_scheme(tmp_path):
+    """make demo's script with every scheme (--tiny, the spinning disk): a row and a file each."""
+    rows = experiment("scheme_comparison")(
+        ["--out", str(tmp_path), "--tiny", "--scenes", "spinning_disk", "--quiet"])
+    assert [r["scheme"] for r in rows] == list(SCHEMES)
+    assert all(r["steps"] == 20 and np.isfinite(r["final/initial energy"]) and not r["non-finite"]
+               for r in rows)
+    spinning = {r["scheme"]: r["angular momentum drift"] for r in rows}
+    assert spinning["apic"] < 1e-12 < spinning["pic"]
+    assert all((tmp_path / r["file"]).exists() for r in rows)
 
 
 def test_conservation_table_narrowed(tmp_path):

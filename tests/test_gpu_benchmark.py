@@ -19,6 +19,7 @@ def test_fit_steps_keeps_a_slow_case_inside_its_budget():
     assert fit_steps(500, 10**6, previous, budget_s=10, runs=4) == 2  # never fewer than 2
 
 
+@pytest.mark.slow  # make test-all (a minute and more of compiles); make test keeps the suite's smoke
 def test_gpu_benchmark_smoke_writes_the_table(tmp_path, monkeypatch):
     """Both settings ran every loop case (the one without the flag in its own process, given the
     opt-out and an XLA_FLAGS with the option taken out), then the sweep batch and the gradient."""

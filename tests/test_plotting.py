@@ -2,24 +2,31 @@
 
 from __future__ import annotations
 
+import runpy
+
 import pytest
 from PIL import Image
 
 from jaxapic.app.cli import main
 
-SETS = ["grid.shape=[32,32]", "grid.dx=0.03125", "time.steps=20", "time.save_every=5"]
+# one worker runs these and the make demo script's smoke run, whose compiled programs they share
+# (tests/test_experiments.py; make test's --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("spinning16")
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """A pic and an apic run of the spinning disk (16^2, 20 steps, frames every 5), from ``jaxapic
+    sweep``: the static config of the `make demo` script's smoke run (scheme_comparison.py --tiny,
+    tests/test_experiments.py), so the two tests share their compiled programs."""
+    demo = runpy.run_path("experiments/scheme_comparison.py", run_name="experiment")
+    sets = [*demo["TINY"]["spinning_disk"], f"time.steps={demo['TINY_STEPS']}",
+            f"time.save_every={demo['TINY_SAVE_EVERY']}"]
     folder = tmp_path_factory.mktemp("runs")
-    paths = []
-    for scheme in ("pic", "apic"):
-        out = folder / f"{scheme}.h5"
-        args = sum((["--set", s] for s in [*SETS, f"scheme.name={scheme}"]), [])
-        assert main(["run", "configs/spinning_disk.toml", *args, "--out", str(out)]) == 0
-        paths.append(out)
-    return paths
+    args = sum((["--set", s] for s in sets), [])
+    assert main(["sweep", "configs/spinning_disk.toml", *args, "--over", "scheme.name=pic,apic", "--out",
+                 str(folder), "--quiet"]) == 0
+    return [folder / "run_0000.h5", folder / "run_0001.h5"]
 
 
 def test_plot_overlays_runs(runs, tmp_path, capsys):
