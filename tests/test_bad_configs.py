@@ -78,7 +78,7 @@ BROKEN = [  # (--set items or a config file's text, initial-state defect, expect
     ([], "no_particles", "not an initial-state file (no /particles group)"),
     # 1e12 nodes: more memory than any machine has; refused before compiling, naming the keys
     (["grid.shape=[1000000,1000000]"], None, "grid.shape = [1000000, 1000000], 208 particles, "
-     "time.steps = 7, time.save_every = 3: the run needs about 8e+04 GB of memory"),
+     "time.steps = 14, time.save_every = 6: the run needs about 8e+04 GB of memory"),
 ]
 
 
@@ -159,5 +159,5 @@ def test_a_sweep_too_large_for_memory_is_refused_with_its_batch(tmp_path, capsys
                  "--over", "scheme.flip_ratio=0.1,0.2", "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1
-    assert "time.save_every = 3 x a batch of 2 runs: the run needs about 1.6e+05 GB" in err, err
+    assert "time.save_every = 6 x a batch of 2 runs: the run needs about 1.6e+05 GB" in err, err
     assert not out.exists()

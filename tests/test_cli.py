@@ -1,7 +1,13 @@
-"""`jaxapic run`: the output layout of docs/design.md §4, its agreement with the library, bad input."""
+"""`jaxapic run`: the output layout of docs/design.md §4, its agreement with the library, bad input.
+
+Every float64 run here is one compiled program (`SETTINGS`: APIC on a 16 x 16 grid, 208 particles,
+frames every 6 steps, diagnostics every 3; an initial-state file holds as many particles), also
+that of test_diagnostics_every.py's runs with records every 3 steps.
+"""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tomllib
@@ -15,11 +21,17 @@ import pytest
 
 import jaxapic
 from jaxapic import Grid, make_particles, make_scheme, particle_diagnostics
+from jaxapic.app.build import build
 from jaxapic.app.cli import main
 from jaxapic.app.config import load_config
-from jaxapic.app.runfiles import write_initial_state
+from jaxapic.app.runfiles import write_initial_state, write_run
 
-SETTINGS = ["grid.shape=[16,16]", "grid.dx=0.0625", "time.steps=7", "time.save_every=3"]
+# one pytest-xdist worker (make test's --dist loadgroup) runs the rotating disk's program for all of its
+# tests
+pytestmark = pytest.mark.xdist_group("rotating16")
+
+SETTINGS = ["grid.shape=[16,16]", "grid.dx=0.0625", "time.steps=14", "time.save_every=6"]
+N = 208  # the rotating disk's particles on that grid
 
 
 def sets(*items):
@@ -36,12 +48,13 @@ def run_cli(tmp_path, *args):
     return code, out
 
 
-def random_init(path, n=40, d=2, seed=1, with_C=True):
-    """A random cloud whose quadratic stencils fit a 16^d grid of dx 1/16; returns the arrays."""
+def random_init(path, n=N, d=2, seed=1, with_C=True):
+    """A random cloud whose quadratic stencils fit a 16^d grid of dx 1/16, its velocities N(0, 1) about
+    a drift of 0.5 (that the grid keeps, where it averages the noise out); returns the arrays."""
     rng = np.random.default_rng(seed)
     arrays = {
-        "x": rng.uniform(0.2, 0.8, (n, d)),
-        "v": rng.normal(size=(n, d)),
+        "x": rng.uniform(0.2, 0.75, (n, d)),
+        "v": rng.normal(size=(n, d)) + 0.5 * np.linspace(1.0, 0.5, d),
         "mass": rng.uniform(0.5, 2.0, n),
         "volume": np.full(n, 1e-3),
         "C": rng.normal(size=(n, d, d)),
@@ -60,7 +73,7 @@ def test_output_layout(tmp_path):
     diagnostics recorded every 3 steps and at the last, their steps in /diagnostics/step."""
     code, out = run_cli(tmp_path, *SMALL, *sets("time.diagnostics_every=3"))
     assert code == 0
-    T, F = 4, 4
+    T, F = 6, 4
     with h5py.File(out) as f:
         assert set(f) == {"diagnostics", "frames", "state"}
         assert set(f.attrs) == {"config", "jaxapic_version", "complete"}
@@ -90,13 +103,13 @@ def test_output_layout(tmp_path):
                      if isinstance(obj, h5py.Dataset) else None)
         assert found == want
         diag, frames = f["diagnostics"], f["frames"]
-        np.testing.assert_array_equal(diag["step"][()], [0, 3, 6, 7])
-        np.testing.assert_array_equal(frames["step"][()], [0, 3, 6, 7])
+        np.testing.assert_array_equal(diag["step"][()], [0, 3, 6, 9, 12, 14])
+        np.testing.assert_array_equal(frames["step"][()], [0, 6, 12, 14])
         dt = float(tomllib.loads(f.attrs["config"])["time"]["dt"])
-        np.testing.assert_array_equal(diag["time"][()], np.array([0, 3, 6, 7]) * dt)
+        np.testing.assert_array_equal(diag["time"][()], np.array([0, 3, 6, 9, 12, 14]) * dt)
         np.testing.assert_array_equal(frames["x"][-1], f["state/particles/x"][()])
         np.testing.assert_array_equal(frames["speed"][()], np.linalg.norm(frames["v"][()], axis=-1))
-        assert f["state/step"][()] == 7
+        assert f["state/step"][()] == 14
         config_text = f.attrs["config"]
     # the stored config is the resolved one and reloads to the same values
     stored = tmp_path / "stored.toml"
@@ -133,11 +146,12 @@ def test_xdmf_points_at_existing_datasets(tmp_path):
                 assert tuple(map(int, slab.get("Dimensions").split())) == shape[1:]
 
 
-@pytest.mark.parametrize("scheme", ["pic", "apic", "rpic"])
+@pytest.mark.parametrize("scheme", [pytest.param("pic", marks=pytest.mark.slow), "apic",
+                                    pytest.param("rpic", marks=pytest.mark.slow)])
 def test_cli_matches_library(tmp_path, scheme):
-    """The CLI's diagnostics and frames equal seven steps written out with the library's transfers
-    (P2G, G2P, x += dt v) on the same particles, at a dt that moves them by several percent of a
-    cell per step."""
+    """The CLI's diagnostics and frames equal fourteen steps written out with the library's transfers
+    (P2G, G2P, x += dt v) on the same particles, at a dt that moves them by a few percent of a
+    cell per step (pic and rpic, another compile each, in make test-all)."""
     dt = 0.005  # |v| ~ 1, dx = 1/16: CFL ~ 0.1
     init = tmp_path / "init.h5"
     a = random_init(init)
@@ -154,14 +168,15 @@ def test_cli_matches_library(tmp_path, scheme):
 
     p = s.prepare(make_particles(**{k: jnp.asarray(v) for k, v in a.items()}))
     step = jax.jit(step)
-    expected = [particle_diagnostics(p, grid, s.kernel)]
-    for _ in range(7):
+    observe = jax.jit(particle_diagnostics, static_argnums=(1, 2))
+    expected = [observe(p, grid, s.kernel)]
+    for _ in range(14):
         p = step(p)
-        expected.append(particle_diagnostics(p, grid, s.kernel))
+        expected.append(observe(p, grid, s.kernel))
     with h5py.File(out) as f:
         assert np.all(f["diagnostics/out_of_domain"][()] == 0)  # no clamping: the library steps hold
         recorded = f["diagnostics/step"][()]  # every time.diagnostics_every steps, and the last
-        assert recorded[0] == 0 and recorded[-1] == 7
+        assert recorded[0] == 0 and recorded[-1] == 14
         for name in ("mass", "linear_momentum", "angular_momentum", "kinetic_energy",
                      "affine_kinetic_energy"):
             want = np.stack([np.asarray(e[name]) for e in expected])[recorded]
@@ -184,6 +199,25 @@ def test_init_without_C_starts_at_zero(tmp_path):
         assert np.any(f["frames/C"][-1] != 0)  # APIC builds C from the grid
 
 
+def test_float32_state_keeps_float64_diagnostics(tmp_path):
+    """precision = float32: the state is float32, every diagnostic of it is computed in float64
+    (`Model.observe`, what the loop records) and a run file keeps the float32 frames and float64
+    diagnostics. The run itself, another compile, in make test-all (below)."""
+    exp = build(load_config("configs/rotating_disk.toml", [*SETTINGS, "precision=float32"]))
+    state = exp.initial_state()
+    diagnostics = jax.jit(exp.model.observe)(state, exp.params, exp.dt)
+    assert state.particles.x.dtype == np.float32
+    assert {k: np.asarray(v).dtype for k, v in diagnostics.items()} == dict.fromkeys(diagnostics, np.float64)
+    p, first = state.particles, {"step": np.zeros(1, int), "time": np.zeros(1)}
+    frames = {**first, **{k: np.asarray(getattr(p, k))[None] for k in "xvC"}}
+    rows = {**first, **{k: np.asarray(v)[None] for k, v in diagnostics.items()}}
+    write_run(tmp_path / "run.h5", rows, frames, "", "test")
+    with h5py.File(tmp_path / "run.h5") as f:
+        assert f["frames/x"].dtype == np.float32
+        assert f["diagnostics/kinetic_energy"].dtype == np.float64
+
+
+@pytest.mark.slow
 def test_float32_run_keeps_float64_diagnostics(tmp_path):
     code, out = run_cli(tmp_path, *SMALL, *sets("precision=float32"))
     assert code == 0
@@ -222,11 +256,20 @@ def test_initial_state_file_round_trip(tmp_path):
         np.testing.assert_array_equal(np.asarray(getattr(q, name)), np.asarray(getattr(p, name)))
 
 
+@pytest.mark.slow  # make test: test_sharding.py's child runs ``python -m jaxapic sweep``
 def test_python_dash_m(tmp_path):
+    """The program, run as ``python -m jaxapic``: the run of the tests above, compiled here first (a
+    no-op when one of them ran in this process) and loaded by the child from this test run's
+    persistent compilation cache (XLA_FLAGS and EQX_ON_ERROR inherited: tests/conftest.py). With
+    devices = 1: the program would start one host device per core for the default, 0, and split
+    the particles over them (another compile)."""
+    args = ["run", "configs/rotating_disk.toml", *SMALL, *sets("devices=1"), "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "here.h5")]) == 0
     out = tmp_path / "m.h5"
-    result = subprocess.run(
-        [sys.executable, "-m", "jaxapic", "run", "configs/box.toml", "--set", "time.steps=2",
-         "--out", str(out)], capture_output=True, text=True, check=False,
-    )
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    result = subprocess.run([sys.executable, "-m", "jaxapic", *args, "--out", str(out)], capture_output=True,
+                            text=True, check=False, env=env)
     assert result.returncode == 0, result.stderr
     assert f"wrote {out}" in result.stdout and out.exists()

@@ -3,7 +3,9 @@
 The records of a k > 1 run equal those of the k = 1 run bit for bit (float64); ``out_of_domain``
 sums the steps since the previous record, the pressure statistics keep their worst, a NaN that
 appears and vanishes between records still stops the run, naming the record; gradients run
-through a k > 1 loop (checkpointed reverse mode; forward mode in the slow suite).
+through a k > 1 loop (forward mode, as runs' loop allows; checkpointed reverse mode in the slow
+suite). The k = 3 run is the program of test_cli.py's runs (the rotating disk on 16 x 16, frames
+every 6 steps) with other traced values.
 """
 
 from __future__ import annotations
@@ -48,20 +50,20 @@ def test_plots_use_the_recorded_steps():
 
 
 @pytest.fixture(scope="module")
-def disks():
-    """Two disks flying apart off a 16^2 grid under gravity (no walls: particles get clamped), run
-    with diagnostics every step and every EVERY steps."""
-    config = load_config("configs/colliding_disks.toml", [
-        "grid.shape=[16,16]", "grid.dx=0.0625", "scene.center_a=[0.25,0.5]", "scene.center_b=[0.75,0.5]",
-        "scene.radius=0.15", "scene.velocity=[-3.0,0.0]", "physics.model=none", "physics.gravity=[0,-9.8]",
-        "time.dt=0.004"])
+def spinning():
+    """A disk spinning fast enough (|v| up to 10) to fly apart off a 16^2 grid under gravity (no
+    walls: particles get clamped), run with diagnostics every step and every EVERY steps."""
+    config = load_config("configs/rotating_disk.toml", [
+        "grid.shape=[16,16]", "grid.dx=0.0625", f"time.steps={STEPS}", f"time.save_every={SAVE_EVERY}",
+        "scene.angular_velocity=40.0", "physics.gravity=[0,-9.8]", "time.dt=0.004"])
     exp = build(config)
     return {k: simulate(exp.model, exp.particles, exp.params, exp.dt, STEPS, SAVE_EVERY, diagnostics_every=k)
             for k in (1, EVERY)}
 
 
-def test_records_equal_the_every_step_run_bit_for_bit(disks):
-    every, sparse = disks[1], disks[EVERY]
+@pytest.mark.xdist_group("rotating16")  # the worker of test_cli.py's runs (make test's --dist loadgroup)
+def test_records_equal_the_every_step_run_bit_for_bit(spinning):
+    every, sparse = spinning[1], spinning[EVERY]
     recorded = sparse.diagnostics["step"]
     assert recorded.tolist() == [0, 3, 6, 9, 12, 14]
     np.testing.assert_array_equal(sparse.diagnostics["time"], every.diagnostics["time"][recorded])
@@ -74,10 +76,11 @@ def test_records_equal_the_every_step_run_bit_for_bit(disks):
         np.testing.assert_array_equal(a, b)
 
 
-def test_the_subgrid_velocity_is_recorded_and_written(disks, tmp_path):
+@pytest.mark.xdist_group("rotating16")  # the worker of test_cli.py's runs (make test's --dist loadgroup)
+def test_the_subgrid_velocity_is_recorded_and_written(spinning, tmp_path):
     """The last record is ``diagnostics.subgrid_velocity`` of the final state (its values: test_subgrid);
     run files hold it as recorded."""
-    run = disks[EVERY]
+    run = spinning[EVERY]
     recorded = run.diagnostics["subgrid_velocity"]
     assert recorded.dtype == np.float64 and recorded.shape == (6,)
     observe = jax.jit(subgrid_velocity, static_argnums=(1, 2))
@@ -87,12 +90,13 @@ def test_the_subgrid_velocity_is_recorded_and_written(disks, tmp_path):
     np.testing.assert_array_equal(read_run(tmp_path / "run.h5")["diagnostics"]["subgrid_velocity"], recorded)
 
 
-def test_out_of_domain_sums_the_steps_since_the_previous_record(disks):
-    clamped = disks[1].diagnostics["out_of_domain"]
-    recorded = disks[EVERY].diagnostics["step"]
-    assert np.count_nonzero(clamped[1:]) > 3  # the disks leave the grid
+@pytest.mark.xdist_group("rotating16")  # the worker of test_cli.py's runs (make test's --dist loadgroup)
+def test_out_of_domain_sums_the_steps_since_the_previous_record(spinning):
+    clamped = spinning[1].diagnostics["out_of_domain"]
+    recorded = spinning[EVERY].diagnostics["step"]
+    assert np.count_nonzero(clamped[1:]) > 3  # the particles leave the grid
     since = [clamped[a + 1:b + 1].sum() for a, b in zip(recorded[:-1], recorded[1:], strict=True)]
-    np.testing.assert_array_equal(disks[EVERY].diagnostics["out_of_domain"], [0, *since])
+    np.testing.assert_array_equal(spinning[EVERY].diagnostics["out_of_domain"], [0, *since])
 
 
 # A stand-in step with scripted statistics (the new step's index n = state.step + 1): it clamps
@@ -190,18 +194,20 @@ def final_energy_gradient(every: int, adjoint) -> float:
                      save=lambda s: s.time, diagnostics_every=every, adjoint=adjoint)[0]
 
     derivative = jax.grad if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) else jax.jacfwd
-    return float(derivative(energy)(0.01))
+    return float(jax.jit(derivative(energy))(0.01))  # one program: nothing runs op by op
 
 
 EXPECTED = float(np.sum((V0 + 3 * 0.01 * np.array([0.0, -9.8])) @ (3 * np.array([0.0, -9.8]))))
 
 
+def test_forward_mode_runs_through_a_k_loop():
+    """Intervals of 2 and 1 steps in forward mode (the while loops of runs' loop, `advance_core`):
+    the exact derivative."""
+    np.testing.assert_allclose(final_energy_gradient(2, diffrax.ForwardMode()), EXPECTED, rtol=1e-12)
+
+
+@pytest.mark.slow
 def test_checkpointed_reverse_mode_runs_through_a_k_loop():
     """Intervals of 2 and 1 steps in reverse mode with 2 checkpoints: the exact derivative."""
     grad = final_energy_gradient(2, diffrax.RecursiveCheckpointAdjoint(checkpoints=2))
     np.testing.assert_allclose(grad, EXPECTED, rtol=1e-12)
-
-
-@pytest.mark.slow
-def test_forward_mode_runs_through_a_k_loop():
-    np.testing.assert_allclose(final_energy_gradient(2, diffrax.ForwardMode()), EXPECTED, rtol=1e-12)

@@ -1,12 +1,19 @@
 """Checkpoint and resume: a run killed partway (SIGKILL of a subprocess) leaves a file that reads as
-incomplete, and ``jaxapic run --resume`` finishes it bit for bit as the uninterrupted run."""
+incomplete, and ``jaxapic run --resume`` finishes it bit for bit as the uninterrupted run.
+
+The killed child loads the run this process compiled just before from the test run's persistent
+compilation cache (`child_env`), and the configs are those of other tests (the 32 x 32 disks of
+test_sweep.py, the 33 x 17 tank of test_fluid.py), so a case compiles its run at most once.
+"""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import h5py
+import jax
 import numpy as np
 import pytest
 
@@ -14,6 +21,8 @@ from jaxapic.app.cli import main
 from jaxapic.app.runfiles import IncompleteRunError, read_group, read_run
 
 CONFIG = "configs/colliding_disks.toml"
+# one pytest-xdist worker (make test's --dist loadgroup) runs the disks' program for all of its tests
+pytestmark = pytest.mark.xdist_group("disks32")
 
 # The child runs the real command and SIGKILLs itself at a chosen point of the k-th frame: just
 # after the checkpoint commit, or after the frame's rows were appended but before its checkpoint.
@@ -38,15 +47,27 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
+def child_env() -> dict:
+    """This environment (XLA_FLAGS with optimisation level 0, EQX_ON_ERROR: tests/conftest.py) and the
+    test run's persistent compilation cache, for a child process."""
+    return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+
+
 def _datasets(path):
     with h5py.File(path) as f:
         return read_group(f), dict(f.attrs)
 
 
-# diagnostics every 5 steps: the cut file's rows past its checkpoint are found by /diagnostics/step
+# diagnostics every 5 steps: the cut file's rows past its checkpoint are found by /diagnostics/step.
+# The program of test_sweep.py's single runs (frames every 10 steps, diagnostics every 5, 32 x 32, the
+# linear kernel: the State carries B_p)
 DISKS = ["time.steps=47", "time.save_every=10", "time.diagnostics_every=5", "grid.shape=[32,32]",
-         "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14"]
-# an incompressible run: its State carries the pressure solve's stats as well
+         "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14",
+         "scheme.kernel=linear"]
+# an incompressible run: its State carries the pressure solve's stats as well (the program of
+# test_fluid.py's deterministic-files test: frames every 10 steps, 33 x 17)
 SLOSHING = ["time.steps=47", "time.save_every=10", "grid.shape=[33,17]", "grid.dx=0.03125"]
 
 
@@ -62,7 +83,7 @@ def test_resume_after_kill_is_bit_identical(tmp_path, capsys, config, settings, 
     assert main([*args, "--out", str(full)]) == 0
     cut = tmp_path / "cut.h5"
     child = subprocess.run([sys.executable, "-c", KILLER, where, str(k), *args, "--out", str(cut)],
-                           capture_output=True, text=True, check=False)
+                           capture_output=True, text=True, check=False, env=child_env())
     assert child.returncode == -9, child.stderr  # killed, not finished
     with h5py.File(cut) as f:
         assert not f.attrs["complete"]
@@ -88,7 +109,8 @@ def test_resume_after_kill_is_bit_identical(tmp_path, capsys, config, settings, 
 
 def test_resume_refuses_complete_runs_and_extra_arguments(tmp_path, capsys):
     out = tmp_path / "a.h5"
-    assert main(["run", CONFIG, "--set", "time.steps=2", "--out", str(out), "--quiet"]) == 0
+    short = [a for s in [*DISKS, "time.steps=10"] for a in ("--set", s)]  # the program of the disks above
+    assert main(["run", CONFIG, *short, "--out", str(out), "--quiet"]) == 0
     assert main(["run", "--resume", str(out)]) == 2
     assert "already complete" in capsys.readouterr().err
     assert main(["run", CONFIG, "--resume", str(out)]) == 2

@@ -1,4 +1,9 @@
-"""The time loop: frame bookkeeping, agreement with stepping by hand, no recompiles, early NaN stop."""
+"""The time loop: frame bookkeeping, agreement with stepping by hand, no recompiles, early NaN stop.
+
+The round trips of the loop, grid-energy and FLIP-ratio tests are one compiled loop (pic_flip with
+the linear kernel, the ratio traced: 0 is PIC); the blow-up runs the program of test_sweep.py's
+single runs (the 32 x 32 elastic disks) with another dt.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +17,11 @@ import pytest
 
 import jaxapic.loop as simulate_module
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_diagnostics, sample_ball
-from jaxapic.app.build import resolve_dt
-from jaxapic.loop import NonFiniteError, frame_steps, segment_lengths, simulate, simulate_round_trips
+from jaxapic.app.build import build, resolve_dt
+from jaxapic.app.config import load_config
+from jaxapic.loop import NonFiniteError, frame_steps, segment_lengths, simulate_round_trips
 from jaxapic.materials import FixedCorotated, MaterialParams, WeaklyCompressibleFluid
 from jaxapic.model import Model
-from jaxapic.physics.boundary import Boundary
 from jaxapic.state import Params
 
 GRID = Grid((16, 16), 1 / 16)
@@ -42,26 +47,33 @@ def test_segment_lengths(start, steps, save_every, expected):
     assert segment_lengths(start, steps, save_every) == expected
 
 
-@pytest.mark.parametrize("name", ["pic", "apic"])
-def test_loop_matches_stepping_by_hand(name):
-    scheme = make_scheme(name, "quadratic")
+@pytest.mark.parametrize("name, kernel", [("pic_flip", "linear"),
+                                          pytest.param("pic", "quadratic", marks=pytest.mark.slow),
+                                          pytest.param("apic", "quadratic", marks=pytest.mark.slow)])
+def test_loop_matches_stepping_by_hand(name, kernel):
+    """Five round trips of the loop equal five by hand (pic_flip at a FLIP ratio of 0.7: the loop of
+    the two tests below; pic and apic, another compile each, in make test-all)."""
+    scheme = make_scheme(name, kernel)
     p = disk(scheme)
-    run = simulate_round_trips(scheme, GRID, p, steps=5, save_every=2)
+    params = SchemeParams(flip_ratio=jnp.asarray(0.7))
+    run = simulate_round_trips(scheme, GRID, p, steps=5, save_every=2, params=params)
+    trip = jax.jit(lambda p: scheme.g2p(p, g := scheme.p2g(p, GRID, params), g, GRID, params))
     for _ in range(5):
-        g = scheme.p2g(p, GRID)
-        p = scheme.g2p(p, g, g, GRID)
+        p = trip(p)
     np.testing.assert_allclose(run.particles.v, p.v, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(run.frames["v"][-1], p.v, rtol=1e-12, atol=1e-15)
-    final = particle_diagnostics(p, GRID, scheme.kernel)
+    final = jax.jit(particle_diagnostics, static_argnums=(1, 2))(p, GRID, scheme.kernel)
     np.testing.assert_allclose(run.diagnostics["kinetic_energy"][-1], final["kinetic_energy"], rtol=1e-12)
     assert run.frames["x"].shape == (4, p.num, 2) and run.diagnostics["mass"].shape == (6,)
 
 
 def test_grid_kinetic_energy_is_the_transfer_grid():
     """Step 0 holds the KE of the initial P2G; it bounds the particle energy for PIC from below
-    before G2P and from above after it (PIC round trips never add energy)."""
-    scheme = make_scheme("pic", "quadratic")
-    run = simulate_round_trips(scheme, GRID, disk(scheme), steps=3)
+    before G2P and from above after it (PIC round trips never add energy). PIC as pic_flip at a
+    FLIP ratio of 0 (exactly PIC): the loop of the tests above and below."""
+    scheme = make_scheme("pic_flip", "linear")
+    run = simulate_round_trips(scheme, GRID, disk(scheme), steps=5, save_every=2,
+                               params=SchemeParams(flip_ratio=jnp.asarray(0.0)))
     d = run.diagnostics
     assert np.all(d["grid_kinetic_energy"] <= d["kinetic_energy"][:1] * (1 + 1e-12))
     assert np.all(d["kinetic_energy"][1:] <= d["grid_kinetic_energy"][1:] * (1 + 1e-12))
@@ -84,24 +96,28 @@ def test_new_flip_ratio_does_not_recompile(monkeypatch):
     monkeypatch.setattr(Model, "step_function", lambda *a: (traces.append(1), real_step_function(*a))[1])
     simulate_module._advance.clear_cache()
     runs = [simulate_round_trips(scheme, GRID, p, 2, params=SchemeParams(jnp.asarray(a)))
-            for a in (0.1, 0.9, 0.3)]
+            for a in (0.1, 0.9, 0.3)]  # frames every 2 steps: the loop of the tests above
     assert len(traces) == 1  # traced once here, and one compile serves every ratio
     assert not np.allclose(runs[0].particles.v, runs[1].particles.v)
 
 
+# test_sweep.py's disks: frames every 10 steps, diagnostics every 5
+DISKS = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
+         "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.save_every=10", "scheme.kernel=linear"]
+
+
+@pytest.mark.xdist_group("disks32")  # the worker of test_sweep.py's runs (make test's --dist loadgroup)
 def test_nan_stops_the_run_at_the_end_of_its_frame_interval(monkeypatch):
-    """An elastic disk with a dt far above the CFL limit blows up; the run stops at the end of the
+    """Elastic disks with a dt far above the CFL limit blow up; the run stops at the end of the
     frame interval where the first NaN / inf appeared instead of finishing its 5000 steps."""
-    scheme = make_scheme("apic", "quadratic")
-    p = disk(scheme)
-    params = Params(gravity=jnp.zeros(2), material=MaterialParams(jnp.asarray(1e4), jnp.asarray(0.3)))
+    exp = build(load_config("configs/colliding_disks.toml", [*DISKS, "time.steps=5000", "time.dt=0.05",
+                                                            "time.allow_unstable=true"]))
     lengths = []
     real_advance = simulate_module._advance
     monkeypatch.setattr(simulate_module, "_advance",
                         lambda *a: (lengths.append(int(a[4])), real_advance(*a))[1])  # a[4]: the length
     with pytest.raises(NonFiniteError, match=r"step (\d+) .*not finite") as err:
-        simulate(Model(scheme, GRID, FixedCorotated(), walls=Boundary("none")), p, params, 0.05, 5000,
-                 save_every=4)
+        exp.run()
     failed_at = int(re.search(r"step (\d+)", str(err.value)).group(1))
     assert 0 < failed_at <= sum(lengths) < 5000
     assert failed_at > sum(lengths[:-1])  # inside the last segment run
@@ -124,7 +140,8 @@ def test_cfl_diagnostic_includes_the_wave_speed(physics_model, wave_speed):
     state = model.init(p)
     max_speed = np.max(np.linalg.norm(np.asarray(p.v), axis=-1))
     dt = 1e-4
-    cfl = model.observe(state, params, dt)["cfl"]
+    observe = jax.jit(model.observe)  # one program, not the diagnostics op by op
+    cfl = observe(state, params, dt)["cfl"]
     np.testing.assert_allclose(cfl, (wave_speed + max_speed) * dt / GRID.dx, rtol=1e-13)
     auto = resolve_dt("auto", 0.4, False, model, params, p)
-    np.testing.assert_allclose(model.observe(state, params, auto)["cfl"], 0.4, rtol=1e-14)
+    np.testing.assert_allclose(observe(state, params, auto)["cfl"], 0.4, rtol=1e-14)
