@@ -1,8 +1,11 @@
 """Incompressible liquids on the MAC grid: the transfers onto faces, the pressure projection, the
 physics tests (hydrostatics, Taylor-Green, the Martin & Moyce dam break) and gradients."""
 
+import functools
 import runpy
+import tomllib
 
+import equinox as eqx
 import h5py
 import jax
 import jax.numpy as jnp
@@ -26,9 +29,17 @@ MAC = {2: mac.MACGrid(jaxapic.Grid((14, 12), 0.1, (-0.3, 0.2))),
        3: mac.MACGrid(jaxapic.Grid((9, 8, 10), 0.1, (0.1, -0.2, 0.0)))}
 NUM = {2: 60, 3: 80}
 FLUID_SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
-# every scheme with the quadratic kernel in 2D and 3D; the affine schemes with every kernel in 2D
+# every scheme with the quadratic kernel in 2D and 3D; the affine schemes with every kernel in 2D.
+# `make test` keeps one case per distinct path (each case compiles its own round trip): P2G without an
+# affine part and FLIP's identity (flip), APIC with the linear kernel's B_p and in 3D (the programs
+# the affine-field test reuses), RPIC with a smooth kernel; the rest run under `make test-all`.
+FAST_CASES = {("flip", "quadratic", 2), ("apic", "linear", 2), ("rpic", "cubic", 2), ("apic", "quadratic", 3)}
 CASES = [(name, "quadratic", d) for d in (2, 3) for name in FLUID_SCHEMES]
 CASES += [(name, kernel, 2) for name in ("rpic", "apic") for kernel in ("linear", "cubic")]
+# each case's tests on one pytest-xdist worker (``--dist loadgroup``): the affine-field test reuses the
+# round trip compiled there
+CASES = [pytest.param(*case, marks=[pytest.mark.xdist_group("fluid-mac-{}-{}-{}".format(*case))]
+                      + ([] if case in FAST_CASES else [pytest.mark.slow])) for case in CASES]
 
 
 def cloud(d: int, kernel, seed: int):
@@ -84,8 +95,14 @@ def test_mac_round_trip_conserves_mass_momentum_and_affine_angular_momentum(name
         np.testing.assert_allclose(q.v, p.v, atol=1e-12)
 
 
-@pytest.mark.parametrize("kernel", list(jaxapic.KERNELS))
-@pytest.mark.parametrize("d", [2, 3])
+# `make test`: the two cases whose round trips are compiled above (2D linear, 3D quadratic); the
+# others (a compile each) run under `make test-all`
+AFFINE_CASES = [pytest.param(d, k, marks=[pytest.mark.xdist_group(f"fluid-mac-apic-{k}-{d}")]
+                             + ([] if (d, k) in {(2, "linear"), (3, "quadratic")} else [pytest.mark.slow]))
+                for d in (2, 3) for k in jaxapic.KERNELS]
+
+
+@pytest.mark.parametrize("d, kernel", AFFINE_CASES)
 def test_mac_apic_keeps_an_affine_field_exactly(kernel, d):
     """v(x) = A x + b with C = A survives an APIC round trip on the faces exactly."""
     scheme = jaxapic.make_scheme("apic", kernel)
@@ -119,15 +136,15 @@ def test_projection_leaves_no_divergence_in_fluid_cells(d, full):
     rng = np.random.default_rng(d)
     velocity = tuple(jnp.where(f, jnp.asarray(rng.normal(size=f.shape)), 0.0) for f in faces)
     tolerance = 1e-10
-    projected, stats = jax.jit(lambda u, labels: fluid.project(u, labels, faces, grid, 1.0, tolerance, 1000))(
-        velocity, labels)
+    project = jax.jit(lambda u, labels: fluid.project(u, labels, faces, grid, 1.0, tolerance, 1000))
+    projected, stats = project(velocity, labels)
     assert bool(stats.converged) and 0 < int(stats.iterations) < 1000
     div = np.asarray(fluid.divergence(projected, grid.dx))[np.asarray(labels) == fluid.FLUID]
     scale = max(float(np.abs(u).max()) for u in projected) / grid.dx
     assert np.abs(div).max() < 10 * tolerance * scale * np.sqrt(div.size)
     for u, f in zip(projected, faces, strict=True):
         assert np.all(np.asarray(u)[~f] == 0)
-    again, _ = fluid.project(projected, labels, faces, grid, 1.0, tolerance, 1000)
+    again, _ = project(projected, labels)  # the same program (run op by op it compiled every primitive)
     for u, w in zip(projected, again, strict=True):
         np.testing.assert_allclose(w, u, atol=1e-8 * scale * grid.dx)
 
@@ -162,10 +179,10 @@ def test_pressure_tolerance_has_one_default_for_library_and_configs():
     assert fluid.pressure_tolerance(None, "float32") == 1e-5
     assert fluid.pressure_tolerance(3e-7, jnp.float32) == 3e-7
     for precision, expected in (("float64", 1e-8), ("float32", 1e-5)):
-        exp = experiment("hydrostatic_tank", f"precision={precision}")
+        exp = experiment("hydrostatic_tank", f"precision={precision}", *SMALL_TANK_AT_REST)
         assert exp.model.dynamics.pressure_tolerance == expected
         assert fluid.pressure_tolerance(Incompressible().pressure_tolerance, precision) == expected
-    given = experiment("hydrostatic_tank", "physics.pressure_tolerance=1e-9")
+    given = experiment("hydrostatic_tank", "physics.pressure_tolerance=1e-9", *SMALL_TANK_AT_REST)
     assert given.model.dynamics.pressure_tolerance == 1e-9
 
 
@@ -214,6 +231,39 @@ def test_face_kinetic_energy_counts_only_open_faces(closed_pool):
     np.testing.assert_allclose(jax.jit(lambda s: s.kinetic_energy(faces))(state), expected, rtol=1e-13)
 
 
+def experiment(config: str, *overrides: str):
+    return build(load_config(f"configs/{config}.toml", list(overrides)))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def advance(model: Model, state, params, dt, steps):
+    """`steps` steps of `model` from `state`, a plain loop of the step (no diagnostics): `steps`, `dt`
+    and `params` are traced, so one compile per model (and particle count) serves every test that
+    runs it, whatever their lengths and time steps."""
+    step = model.step_function()
+    return jax.lax.fori_loop(0, steps, lambda i, s: step(s, params, dt), state)
+
+
+def scan_steps(exp, steps: int, record):
+    """(the state after `steps` steps of `exp`, ``record(state)`` after each step, stacked): one jitted
+    scan of the step, with no diagnostics or frames (the run loop's program is twice as large)."""
+    step = exp.model.step_function()
+
+    def one(state, _):
+        state = step(state, exp.params, exp.dt)
+        return state, record(state)
+
+    return jax.jit(lambda s: jax.lax.scan(one, s, None, length=steps))(exp.initial_state())
+
+
+# 16 x 16 cells with 2 wall cells: the Taylor-Green box is the 12 x 12 cells inside (576 particles),
+# Euler advection (a smaller program than the default midpoint; what these tests check is in the
+# transfers and the walls); the no-slip test and the energy test run the same pic program
+SMALL_TAYLOR_GREEN = ["grid.shape=[17,17]", "grid.dx=0.0625", "scene.lo=[0.125,0.125]",
+                      "scene.hi=[0.875,0.875]", "physics.advection=euler"]
+
+
+@pytest.mark.xdist_group("fluid-taylor-green")  # with the energy test: one pic program
 def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it():
     """The Taylor-Green field u = U (sin kx cos ky, -cos kx sin ky) in a closed box (12 x 12 cells
     inside 2 wall cells) runs along the bottom wall with u_x = U sin kx. One pic step (dt = 1e-6):
@@ -223,10 +273,8 @@ def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it(
     slip and s (1 - 2 w) = 0.38 with no slip; a no-slip flag that is ignored gives 0.87 there."""
     ratios = {}
     for kind in ("slip", "sticky"):
-        e = experiment("taylor_green_vortex", "scheme.name=pic", "grid.shape=[17,17]", "grid.dx=0.0625",
-                       f"boundary.kind={kind}", "scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]")
-        step = e.model.step_function()
-        state = jax.jit(lambda s, e=e, step=step: step(s, e.params, 1e-6))(e.initial_state())
+        e = experiment("taylor_green_vortex", "scheme.name=pic", *SMALL_TAYLOR_GREEN, f"boundary.kind={kind}")
+        state = advance(e.model, e.initial_state(), e.params, 1e-6, 1)
         v0, v = np.asarray(e.particles.v), np.asarray(state.particles.v)
         near = np.isclose(np.asarray(e.particles.x)[:, 1], 0.125 + 0.25 * 0.0625) & (np.abs(v0[:, 0]) > 0.5)
         assert near.sum() >= 8
@@ -236,10 +284,19 @@ def test_no_slip_walls_hold_back_the_tangential_velocity_free_slip_ones_keep_it(
     np.testing.assert_allclose(ratios["sticky"], ratios["slip"] * (1 - 2 * ghost_weight), atol=0.05)
 
 
+# the gradient's dam break: 32 x 16 cells, a column 8 cells wide and 9.6 high (304 particles)
+SMALL_DAM_BREAK = ["grid.shape=[33,17]", "grid.dx=0.03125", "scene.lo=[0.0625,0.0625]",
+                   "scene.size=[0.25,0.3]"]
+
+
 def test_a_pressure_solve_that_does_not_converge_stops_the_run(tmp_path, capsys):
-    code = main(["run", "configs/dam_break.toml", "--set", "physics.pressure_max_iterations=3",
-                 "--set", "time.steps=5", "--set", "time.diagnostics_every=1", "--out",
-                 str(tmp_path / "r.h5"), "--quiet"])
+    """A CG that stops at its iteration limit (3) before the tolerance makes `jaxapic run` exit with
+    status 1, naming the step and the config keys to change, and write no file (the linear kernel
+    and Euler advection: the smallest 2D run loop to compile)."""
+    settings = [*SMALL_DAM_BREAK, "scheme.kernel=linear", "physics.advection=euler",
+                "physics.pressure_max_iterations=3", "time.steps=5", "time.diagnostics_every=1"]
+    code = main(["run", "configs/dam_break.toml", *(a for s in settings for a in ("--set", s)),
+                 "--out", str(tmp_path / "r.h5"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 1
     assert "step 1 " in err and "the pressure solve did not converge" in err and "after 3 iterations" in err
@@ -247,20 +304,18 @@ def test_a_pressure_solve_that_does_not_converge_stops_the_run(tmp_path, capsys)
     assert not (tmp_path / "r.h5").exists()
 
 
-def experiment(config: str, *overrides: str):
-    return build(load_config(f"configs/{config}.toml", list(overrides)))
-
-
 SMALL_TANK_AT_REST = ["grid.shape=[17,17]", "grid.dx=0.0625", "boundary.thickness=1", "scene.hi=[0.9375,0.5]"]
 
 
 def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     """Hydrostatic balance, every scheme: a 14 x 7-cell tank (16 x 16 cells, free-slip walls) under
-    gravity, 60 steps (t = 0.34), one jit over the five runs. The particles' max speed stays at
-    round-off relative to g t: measured 0.4e-10 (pic, rpic) to 1.2e-10 (flip). Without the
-    extrapolation into air (surface stencils reading faces between two air cells, which keep their
-    P2G value plus dt g) it was 5e-4 (pic, rpic, apic), 2.9e-3 (pic_flip), 5.9e-3 (flip). The step is
-    built from the library's `Incompressible` defaults: its pressure tolerance must be float64's 1e-8."""
+    gravity, 60 steps (t = 0.34), one jit over the five runs (it compiles in about twice the time of
+    one, not five times: separate jits cost more). The particles' max speed stays at round-off
+    relative to g t: measured 0.4e-10 (pic, rpic) to 1.2e-10 (flip). Without the extrapolation into
+    air (surface stencils reading faces between two air cells, which keep their P2G value plus
+    dt g) it was 5e-4 (pic, rpic, apic), 2.9e-3 (pic_flip), 5.9e-3 (flip). The step is built from
+    the library's `Incompressible` defaults (but Euler advection, a smaller program; nothing moves):
+    its pressure tolerance must be float64's 1e-8."""
     exps = [experiment("hydrostatic_tank", f"scheme.name={name}", *SMALL_TANK_AT_REST)
             for name in FLUID_SCHEMES]
     steps = 60
@@ -268,7 +323,7 @@ def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     def run_all():
         speeds, residuals = [], []
         for e in exps:
-            model = Model(e.scheme, e.grid, dynamics=Incompressible(), walls=e.model.walls)
+            model = Model(e.scheme, e.grid, dynamics=Incompressible(advection="euler"), walls=e.model.walls)
             step = model.step_function()
             state = model.init(e.particles)
             state = jax.lax.fori_loop(0, steps, lambda i, s, e=e, step=step: step(s, e.params, e.dt), state)
@@ -281,12 +336,29 @@ def test_a_tank_at_rest_stays_at_rest_for_every_scheme():
     assert np.all(np.asarray(residual) <= 1e-8), residual
 
 
+THREE_D_TANK = ["grid.shape=[9,9,9]", "grid.dx=0.125", "grid.origin=[0,0,0]", "boundary.thickness=1",
+                "physics.gravity=[0,-9.8,0]", "scene.lo=[0.125,0.125,0.125]", "scene.hi=[0.875,0.5,0.875]"]
+
+
 def test_a_3d_tank_at_rest_stays_at_rest():
+    """The same balance in 3D (apic, a 6 x 3 x 6-cell tank in 8^3 cells, 30 steps, Euler advection:
+    a smaller program than the default midpoint), one scan of the step: the 3D step, extrapolation
+    and PCG. Max speed / (g t) measured 3.1e-11, every solve converged, max |div u| dt 3.7e-11.
+    Without the extrapolation into air it is 1.2e-3 (the linear kernel's stencil reads no face
+    between two air cells at rest, so it would not show). The config's midpoint advection through
+    the run loop: the slow test below."""
+    exp = experiment("hydrostatic_tank", *THREE_D_TANK, "physics.advection=euler")
+    state, (converged, divergence) = scan_steps(exp, 30, lambda s: (s.pressure.converged,
+                                                                    s.pressure.divergence))
+    assert np.max(np.linalg.norm(np.asarray(state.particles.v), axis=-1)) / (9.8 * float(state.time)) <= 1e-8
+    assert np.all(np.asarray(converged)) and np.max(np.asarray(divergence)) <= 1e-9
+
+
+@pytest.mark.slow  # the 3D run loop compiles for about a minute; the test above runs in `make test`
+def test_a_3d_tank_at_rest_stays_at_rest_through_the_run_loop():
     """The same balance in 3D (apic, a 6 x 3 x 6-cell tank in 8^3 cells, 30 steps), through
     `jaxapic.experiment`'s run loop: the 3D incompressible step, extrapolation and PCG included."""
-    exp = experiment("hydrostatic_tank", "grid.shape=[9,9,9]", "grid.dx=0.125", "grid.origin=[0,0,0]",
-                     "boundary.thickness=1", "physics.gravity=[0,-9.8,0]", "scene.lo=[0.125,0.125,0.125]",
-                     "scene.hi=[0.875,0.5,0.875]", "time.steps=30", "time.save_every=30")
+    exp = experiment("hydrostatic_tank", *THREE_D_TANK, "time.steps=30", "time.save_every=30")
     run = exp.run()
     v, t = run.frames["v"][-1], run.diagnostics["time"][-1]
     assert np.max(np.linalg.norm(v, axis=-1)) / (9.8 * t) <= 1e-8
@@ -294,7 +366,31 @@ def test_a_3d_tank_at_rest_stays_at_rest():
     assert np.max(run.diagnostics["divergence"]) <= 1e-9
 
 
+def kinetic_energy(particles, dx: float) -> float:
+    """1/2 sum m_p (|v_p|^2 + tr(C_p D_p C_p^T)) in float64 numpy, D_p = dx^2 / 4 I (the quadratic
+    kernel's, the same for every face grid; docs/design.md §3)."""
+    m, v, C = (np.asarray(a, float) for a in (particles.mass, particles.v, particles.C))
+    return 0.5 * float(np.sum(m * (np.sum(v**2, -1) + dx**2 / 4 * np.sum(C**2, (-2, -1)))))
+
+
+@pytest.mark.xdist_group("fluid-taylor-green")
 def test_taylor_green_apic_keeps_far_more_energy_than_pic():
+    """The inviscid Taylor-Green vortex in a closed free-slip box of 12 x 12 cells (16 x 16 with the
+    walls, Euler advection), t = 1 (39 steps of the config's dt = 0.0254). KE(t) / KE(0) with the
+    affine part: measured apic 0.28, pic 2.0e-5 (and flip 0.41, pic_flip 0.32, rpic 0.0027). An
+    APIC that loses its affine part (C left out of P2G or not fitted in G2P) is PIC or worse; the
+    32 x 32 and 64 x 64 numbers: the slow test below."""
+    kept = {}
+    for scheme in ("pic", "apic"):
+        e = experiment("taylor_green_vortex", f"scheme.name={scheme}", *SMALL_TAYLOR_GREEN)
+        start = e.initial_state()
+        state = advance(e.model, start, e.params, e.dt, round(1 / e.dt))
+        kept[scheme] = kinetic_energy(state.particles, e.grid.dx) / kinetic_energy(start.particles, e.grid.dx)
+    assert kept["apic"] > 0.15 and kept["pic"] < 1e-3, kept
+
+
+@pytest.mark.slow  # two compiled run loops at 32 x 32; the 16 x 16 test above runs in `make test`
+def test_taylor_green_apic_keeps_far_more_energy_than_pic_at_32_cells():
     """The inviscid Taylor-Green vortex in a closed free-slip box, 32 x 32 cells, 80 steps of
     dt = 0.0125 (t = 1). Measured KE(t) / KE(0): apic 0.69, pic 0.016 (the 64 x 64 config, 160
     steps: apic 0.826, flip 0.813, pic_flip 0.768, rpic 0.357, pic 0.154)."""
@@ -312,7 +408,39 @@ def fluid_comparison():
     return runpy.run_path("experiments/fluid_comparison.py", run_name="experiment")
 
 
+# configs/dam_break.toml at half its resolution: 64 x 32 cells, a = 12 cells (1152 particles)
+HALF_DAM_BREAK = ["grid.shape=[65,33]", "grid.dx=0.015625", "scene.lo=[0.03125,0.03125]"]
+
+
+def dam_break_front(exp, steps: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """(T, Z, reach) of `exp`'s surge front at every step 0..`steps` (experiments/fluid_comparison.py's
+    T = t sqrt(2 g / a), Z = (max_p x_p - wall) / a), from `scan_steps` recording max_p x_p."""
+    _, front = scan_steps(exp, steps, lambda s: jnp.max(s.particles.x[:, 0]))
+    a, wall, g, reach = fluid_comparison()["column_scales"](tomllib.loads(to_toml(exp.resolved_config)))
+    x = np.concatenate([[np.max(np.asarray(exp.particles.x)[:, 0])], np.asarray(front)])
+    return np.arange(steps + 1) * exp.dt * np.sqrt(2 * g / a), (x - wall) / a, reach
+
+
 def test_dam_break_front_follows_martin_and_moyce():
+    """configs/dam_break.toml at half its resolution (64 x 32 cells, a = 12 cells, 4 particles per
+    cell; pic_flip 0.97, no-slip walls), 100 steps (T = 2.04): the surge front, taken at every step,
+    stays within 6% of Martin & Moyce (1952) at T = 1.22 and 2.00. Measured +0.3%, -3.6% (and -5.8%
+    at T = 2.55, 130 steps). What the band rules out (same resolution, same times), each at both
+    times: free-slip walls (sticky acting as slip) +8.3/+10.1%, FLIP with free slip +9.3/+11.3%,
+    and, no-slip, PIC -10.9/-21.4%, RPIC -7.2/-15.5%. At this resolution it does not tell pic_flip
+    from APIC (+4.5/+3.5%) or FLIP (+1.0/-1.6%); the full resolution's test (slow, below) tells
+    APIC apart."""
+    exp = experiment("dam_break", *HALF_DAM_BREAK)
+    T, Z, reach = dam_break_front(exp, 100)
+    lib = fluid_comparison()
+    errors = lib["front_errors"](T, Z, reach)
+    window = (lib["MARTIN_MOYCE"][:, 0] > 1) & (lib["MARTIN_MOYCE"][:, 0] < T[-1])
+    assert window.sum() == 2 and np.all(np.isfinite(errors[window]))
+    assert np.all(np.abs(errors[window]) < 0.06), errors
+
+
+@pytest.mark.slow  # 310 steps at 128 x 64 cells through the run loop; the half resolution runs above
+def test_dam_break_front_follows_martin_and_moyce_at_full_resolution():
     """configs/dam_break.toml at its resolution (128 x 64 cells, a = 24 cells, 4 particles per
     cell; pic_flip 0.97, no-slip walls): the surge front stays within 10% of Martin & Moyce (1952)
     at T = 1.22, 2.00, 2.55. Measured (experiments/fluid_comparison.py, after the extrapolation into
@@ -331,7 +459,7 @@ def test_dam_break_front_follows_martin_and_moyce():
     assert np.all(np.abs(errors[window]) < 0.10), errors
 
 
-@pytest.mark.slow  # ten compiled sweeps, about a minute; its front measurement runs in the test above
+@pytest.mark.slow  # ten compiled sweeps, about a minute; the dam break tests above measure its front
 def test_fluid_comparison_quick_writes_its_figures(tmp_path):
     fluid_comparison()["main"](["--quick", "--quiet", "--out", str(tmp_path)])
     for name in ("dam_break_front.png", "dam_break_energy.png", "dam_break_snapshots.png",
@@ -339,9 +467,36 @@ def test_fluid_comparison_quick_writes_its_figures(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
 
 
+def test_the_gravity_gradient_through_the_pressure_solve_matches_finite_differences():
+    """d KE(t) / d g after 20 incompressible steps of the dam break (SMALL_DAM_BREAK, pic_flip,
+    no-slip walls, Euler advection: a smaller program), reverse mode through a plain loop of the step
+    and so through custom_linear_solve (the implicit differentiation of the CG solve: the adjoint
+    solves L again), against central differences to 1e-9 relative (h = 3e-6 relative; why: the slow
+    test below). Measured 8.8e-11. The differences evaluate the same compiled program's value: one
+    compile. The app's `gradient` (diffrax's checkpointed adjoint), midpoint advection and the
+    Taylor-Green scene's amplitude and dt: the slow test below."""
+    exp = experiment("dam_break", *SMALL_DAM_BREAK, "physics.advection=euler")
+    step = exp.model.step_function()
+
+    def final_kinetic_energy(gravity):
+        params = eqx.tree_at(lambda p: p.gravity, exp.params, gravity)
+        state = jax.lax.fori_loop(0, 20, lambda i, s: step(s, params, exp.dt), exp.model.init(exp.particles))
+        p = state.particles
+        return 0.5 * jnp.sum(p.mass * jnp.sum(p.v**2, axis=-1))
+
+    value_and_grad = jax.jit(jax.value_and_grad(final_kinetic_energy))
+    gravity = exp.params.gravity
+    grad = value_and_grad(gravity)[1]
+    reference = central_differences(lambda v: value_and_grad(v["g"])[0], {"g": gravity}, rel_step=3e-6)["g"]
+    assert np.all(np.abs(np.asarray(grad)) > 0), grad
+    error = relative_error(grad, reference)
+    assert error < 1e-9, error
+
+
 SMALL_TANK = ["grid.shape=[17,17]", "grid.dx=0.0625", "time.steps=20"]
 
 
+@pytest.mark.slow  # a reverse-mode and a forward compile each; the gravity gradient above runs in `make test`
 @pytest.mark.parametrize("config, overrides, wrt", [
     ("taylor_green_vortex", ["scene.lo=[0.125,0.125]", "scene.hi=[0.875,0.875]", "time.dt=0.02"],
      ["scene.amplitude", "time.dt"]),
