@@ -36,9 +36,13 @@ import typecheck  # noqa: E402  (tests/typecheck.py)
 # jaxtyping's shape checks on every jaxapic function: before anything imports jaxapic
 typecheck.install()
 jax.config.update("jax_enable_x64", True)
-# one cache per test run (every xdist worker of a run shares PYTEST_XDIST_TESTRUNUID)
-COMPILATION_CACHE = Path(tempfile.gettempdir()) / (
-    f"jaxapic-tests-{os.environ.get('PYTEST_XDIST_TESTRUNUID', os.getpid())}")
+# One cache per test run: the process that starts the run (pytest, or xdist's controller) makes the
+# folder and names it in the environment, which its xdist workers and every subprocess a test starts
+# inherit; only that process removes it (a child that runs pytest itself must not, mid-run).
+_OWNS_CACHE = "JAXAPIC_TEST_COMPILATION_CACHE" not in os.environ
+if _OWNS_CACHE:
+    os.environ["JAXAPIC_TEST_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="jaxapic-tests-")
+COMPILATION_CACHE = Path(os.environ["JAXAPIC_TEST_COMPILATION_CACHE"])
 jax.config.update("jax_compilation_cache_dir", str(COMPILATION_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -65,7 +69,7 @@ settings.load_profile(os.environ.get("JAXAPIC_HYPOTHESIS_PROFILE", "jaxapic"))
 
 
 def pytest_sessionfinish(session):
-    if not hasattr(session.config, "workerinput"):  # the controller, after every worker is done
+    if _OWNS_CACHE:  # the controller, after every worker is done
         shutil.rmtree(COMPILATION_CACHE, ignore_errors=True)
 
 # Non-square grids with non-zero origins, so axis-order and origin mistakes show.

@@ -6,6 +6,7 @@ pytest collects the property-test files with it loaded, and every test that runs
 registered schemes (materials) must also run for the new one. (Tests of what only some schemes
 have, such as APIC's exact angular momentum, are parametrized over those by name.) The toy
 scheme's own traced parameter, declared in its file, must reach the config, `build` and gradients.
+Both are checked in one child process that loads the plugin (`PLUGIN_CHILD`).
 """
 
 import json
@@ -33,15 +34,25 @@ def plugin_env() -> dict:
     return {**env, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
 
 
-@pytest.fixture(scope="module")
-def collected() -> list[str]:
-    env = plugin_env()
+def run_plugin_child(run: bool) -> dict:
+    """What `PLUGIN_CHILD` found: the test ids pytest collects from the property-test files with the
+    plugin loaded (``collected``), and the toy's numbers (with `run`, its `Experiment.run` too)."""
     files = [str(TESTS / f) for f in SCHEME_FILES + MATERIAL_FILES]
-    out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "toy_registry",
-                          "-p", "no:cacheprovider", "-m", "", *files],
-                         capture_output=True, text=True, env=env, cwd=TESTS.parent, timeout=300)
+    out = subprocess.run([sys.executable, "-c", PLUGIN_CHILD, str(run), *files], capture_output=True,
+                         text=True, env=plugin_env(), cwd=TESTS.parent, timeout=300)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    return [line for line in out.stdout.splitlines() if "::" in line]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def child() -> dict:
+    return run_plugin_child(run=False)
+
+
+@pytest.fixture(scope="module")
+def collected(child) -> list[str]:
+    assert child["collect"] == 0
+    return child["collected"]
 
 
 def functions_run_for(ids: list[str], name: str) -> set[str]:
@@ -78,11 +89,31 @@ def test_the_check_sees_a_test_that_skips_the_registry():
     assert functions_run_for(["t.py::test_c[rpic]"], "pic") == set()
 
 
-TOY_RUN = """
-import json
+# First pytest's collection of the property-test files with the plugin (the ids it would run), then
+# the toy: toy_registry registers toy_pic and its parameter scheme.toy_gain before the config layer
+# loads. The objective and its derivative in forward mode (a fifth of reverse mode's compile), at
+# gains 1 and 2 (traced: one compile); with "True" as its first argument `Experiment.run` at gain 2
+# as well (another compile: make test-all).
+PLUGIN_CHILD = """
+import json, sys
+import pytest
+
+run = sys.argv[1] == "True"
+
+
+class Collect:
+    ids = []
+
+    def pytest_collection_finish(self, session):
+        Collect.ids = [item.nodeid for item in session.items]
+
+
+code = pytest.main(["--collect-only", "-q", "-p", "toy_registry", "-p", "no:cacheprovider", "-m", "",
+                    *sys.argv[2:]], plugins=[Collect()])
+import diffrax
 import jax
 jax.config.update("jax_enable_x64", True)
-import toy_registry  # registers toy_pic and its parameter scheme.toy_gain before the config layer loads
+import toy_registry
 from jaxapic.app.build import build
 from jaxapic.app.config import describe, load_config
 from jaxapic.app.grad import initial_values, objective_function, traced_keys
@@ -90,35 +121,42 @@ from jaxapic.app.options import ConfigError
 
 base = ["time.steps=3", "time.dt=0.001", "grid.shape=[24,24]", "grid.dx=0.0416667", "devices=1"]
 exp = build(load_config(None, base + ['scheme.name="toy_pic"', "scheme.toy_gain=2.0"]))
-f = objective_function(exp, ["scheme.toy_gain"], "final_kinetic_energy")
-value, grad = jax.value_and_grad(f)(initial_values(exp, ["scheme.toy_gain"]))
+f = objective_function(exp, ["scheme.toy_gain"], "final_kinetic_energy", adjoint=diffrax.ForwardMode())
+values = initial_values(exp, ["scheme.toy_gain"])
+with_slope = jax.jit(lambda v: jax.jvp(f, (v,), (jax.tree.map(jax.numpy.ones_like, v),)))
+value, slope = with_slope(values)
+at_one, _ = with_slope({"scheme.toy_gain": jax.numpy.ones_like(values["scheme.toy_gain"])})
 pic = build(load_config(None, base + ['scheme.name="pic"']))
 try:
     load_config(None, base + ['scheme.name="pic"', "scheme.toy_gain=2.0"])
     refused = ""
 except ConfigError as err:
     refused = str(err)
-print(json.dumps({"gain": float(exp.params.scheme.toy_gain), "keys": traced_keys(exp),
-                  "pic_keys": traced_keys(pic), "ke": float(value), "dke": float(grad["scheme.toy_gain"]),
-                  "pic_ke": float(pic.run().diagnostics["kinetic_energy"][-1]),
-                  "toy_ke": float(exp.run().diagnostics["kinetic_energy"][-1]),
+print(json.dumps({"collect": int(code), "collected": Collect.ids,
+                  "gain": float(exp.params.scheme.toy_gain), "keys": traced_keys(exp),
+                  "pic_keys": traced_keys(pic), "ke": float(value), "dke": float(slope),
+                  "ke_at_gain_1": float(at_one),
+                  "toy_ke": float(exp.run().diagnostics["kinetic_energy"][-1]) if run else None,
                   "refused": refused, "described": "scheme.toy_gain" in describe()}))
 """
 
 
-def test_a_new_schemes_own_parameter_reaches_config_build_and_gradients():
+def test_a_new_schemes_own_parameter_reaches_config_build_and_gradients(child):
     """The toy's `toy_gain`, declared in its file only, is a config key of that scheme (refused for
-    another), set by `build`, listed by `traced_keys` and differentiable; the toy runs the loop."""
-    env = plugin_env()
-    out = subprocess.run([sys.executable, "-c", TOY_RUN], capture_output=True, text=True, env=env,
-                         cwd=TESTS.parent, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    got = json.loads(out.stdout.strip().splitlines()[-1])
+    another), set by `build`, listed by `traced_keys` and differentiable (forward mode), and reaches
+    the loop (``solve``: the objective); `Experiment.run` below."""
+    got = child
     assert got["gain"] == 2.0 and got["described"]
     assert "scheme.toy_gain" in got["keys"] and "scheme.toy_gain" not in got["pic_keys"]
     assert "scheme.toy_gain = 2.0: a parameter of scheme.name = 'toy_pic', not of \"pic\"" in got["refused"]
-    # G2P scales every velocity by the gain each step: with gain 2 the kinetic energy grows, and
-    # d KE / d gain > 0 (a gain of 1 is PIC)
-    assert got["toy_ke"] > 4 * got["pic_ke"] > 0
-    assert abs(got["ke"] - got["toy_ke"]) <= 1e-12 * got["toy_ke"]  # the objective is the file's number
+    # G2P scales every velocity by the gain each step: with gain 2 the kinetic energy grows (over a
+    # gain of 1, which is PIC), and d KE / d gain > 0
+    assert got["ke"] > 4 * got["ke_at_gain_1"] > 0
     assert got["dke"] > 0
+
+
+@pytest.mark.slow
+def test_the_toy_runs_the_loop_of_runs():
+    """`Experiment.run` of the toy: its final kinetic energy is the objective's."""
+    got = run_plugin_child(run=True)
+    assert got["ke"] > 0 and abs(got["ke"] - got["toy_ke"]) <= 1e-12 * got["toy_ke"]
