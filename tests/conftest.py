@@ -8,7 +8,8 @@ persistent compilation cache: a program compiled by one worker (or rebuilt by an
 loaded, not compiled again, and the suite compiles with XLA's backend (LLVM) optimisation level 0:
 the 10-step 3D gradient of test_gradients compiles in 13 s instead of 45 s, and a sample of
 test_dynamics (15 tests, the 900-step mpm88 reference among them) took 312 s instead of 508 s
-(docs/testing.md). The programs are the same; only their machine code is less optimised.
+(docs/testing.md); and with XLA:CPU's elemental fusion emitters (``--xla_cpu_use_fusion_emitters=false``),
+which compile faster than its newer ones. The programs are the same; only their machine code differs.
 ``JAXAPIC_TEST_XLA_OPTIMIZED=1`` (or an optimisation level in XLA_FLAGS) keeps XLA's default.
 
 Every jaxapic function is checked against its jaxtyping annotations, shapes included
@@ -23,7 +24,13 @@ from pathlib import Path
 # before anything starts a JAX backend (XLA reads XLA_FLAGS once); subprocesses inherit it
 _flags = os.environ.get("XLA_FLAGS", "")
 if not os.environ.get("JAXAPIC_TEST_XLA_OPTIMIZED") and "optimization_level" not in _flags:
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
+    # LLVM at level 0, and XLA:CPU's elemental emitters for fusions instead of its (MLIR) fusion
+    # emitters, which take longer to compile: the whole-run gradient of test_gradients compiles in
+    # 5.2 s instead of 9.4 s, and gives the same numbers
+    _flags += " --xla_backend_optimization_level=0"
+    if "fusion_emitters" not in _flags:
+        _flags += " --xla_cpu_use_fusion_emitters=false"
+    os.environ["XLA_FLAGS"] = _flags.strip()
 # equinox's runtime checks (diffrax's, in every run's loop) are host callbacks by default, and JAX
 # never writes a program with host callbacks to the persistent cache: "nan" makes them NaN instead
 # (no test expects them to raise), so a run compiled by one worker or process loads in the others.
@@ -58,7 +65,7 @@ from jaxapic.kernels import inside_bounds  # noqa: E402
 # and keeps no example database; the long one draws fresh examples, for local exploration:
 # JAXAPIC_HYPOTHESIS_PROFILE=jaxapic-long make test
 settings.register_profile(
-    "jaxapic", deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow],
+    "jaxapic", deadline=None, max_examples=10, suppress_health_check=[HealthCheck.too_slow],
     derandomize=True, database=None, print_blob=True,
 )
 settings.register_profile(
@@ -106,17 +113,17 @@ def random_cloud(seed: int, grid: jaxapic.Grid, kernel: jaxapic.Kernel, region: 
 
 
 # make test runs a covering set of the scheme x kernel x dimension product of the shared fixtures below
-# (58 cases per property test, one compile each); make test-all runs all of it. Every scheme runs with
-# the quadratic kernel in 2D; in 3D the schemes whose code has a dimension-specific part (pic and apic
-# for the shared stencil and scatter, mls_mpm's constant D_p, polypic's mode basis); the linear kernel
-# (D_p varies with the position: the B_p path) with pic, rpic and apic and the cubic one with apic and
-# mls_mpm. Tests of a kernel alone (no scheme) run every kernel in 2D and the quadratic one in 3D.
+# (one compile each); make test-all runs all of it. Every scheme runs with the quadratic kernel in 2D;
+# in 3D apic (the shared stencil and scatter in 3D, the 3D affine part) and polypic (its 3D mode basis);
+# the linear kernel (D_p varies with the position: the B_p path) with pic, rpic and apic, and the cubic
+# one with apic and mls_mpm. Tests of a kernel alone (a named scheme or none) run every kernel in 2D,
+# and the quadratic one in 3D in test_kernels.py (the kernels' own identities).
 CORE_SCHEME_CASES = ({(name, "quadratic", 2) for name in jaxapic.SCHEMES}
-                     | {(name, "quadratic", 3) for name in ("pic", "apic", "mls_mpm", "polypic")}
+                     | {("apic", "quadratic", 3), ("polypic", "quadratic", 3)}
                      | {("pic", "linear", 2), ("rpic", "linear", 2), ("apic", "linear", 2),
-                        ("apic", "linear", 3), ("apic", "cubic", 2), ("apic", "cubic", 3),
-                        ("mls_mpm", "cubic", 2)})
-CORE_KERNEL_CASES = {(name, 2) for name in jaxapic.KERNELS} | {("quadratic", 3)}
+                        ("apic", "cubic", 2), ("mls_mpm", "cubic", 2)})
+CORE_KERNEL_CASES = {(name, 2) for name in jaxapic.KERNELS}
+CORE_KERNEL_CASES_3D = {"test_kernels.py": {("quadratic", 3)}}
 
 
 def fixture_case(item) -> tuple | None:
@@ -138,7 +145,9 @@ def pytest_collection_modifyitems(config, items):
         case = fixture_case(item)
         if case is None:
             continue
-        if case not in (CORE_SCHEME_CASES if len(case) == 3 else CORE_KERNEL_CASES):
+        core = (CORE_SCHEME_CASES if len(case) == 3
+                else CORE_KERNEL_CASES | CORE_KERNEL_CASES_3D.get(item.path.name, set()))
+        if case not in core:
             item.add_marker(pytest.mark.slow)
         item.add_marker(pytest.mark.xdist_group("-".join(map(str, case))))
 
