@@ -32,6 +32,10 @@ from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
 from jaxapic.state import Params
 
+# one pytest-xdist worker (make test's --dist loadgroup) runs this file's tests: they share cached
+# programs and fixtures, which another worker would compile again
+pytestmark = pytest.mark.xdist_group("angular_momentum")
+
 STEPS, DT = 100, 2e-3
 TOLERANCE = 1e-13  # relative to momentum_scales "L"
 # Young's moduli of one batch (one compile): 0 is elastic forces off, 5 on. Soft, so that the
@@ -39,14 +43,15 @@ TOLERANCE = 1e-13  # relative to momentum_scales "L"
 # force: E = 100 blows APIC + linear up in 2D within 40 steps, with or without this fix.
 YOUNGS = (0.0, 5.0)
 # physics.model "elastic" for every case, "none" (no stress at all) for the linear kernel. The
-# default suite runs the linear kernel (where the bug was), one "none" run and two smooth-kernel
-# cases; the rest, whose transfers this fix leaves unchanged, run in `make test-all`.
+# default suite runs the linear kernel (where the bug was: apic in 2D and 3D, rpic in 2D), one "none"
+# run and two smooth-kernel cases; the rest, whose transfers this fix leaves unchanged, run in
+# `make test-all`.
 CASES = [(s, k, d, model) for s in ("apic", "rpic", "mls_mpm") for k in KERNELS for d in (2, 3)
          for model in ("none", "elastic") if not (s == "mls_mpm" and k == "linear")
          and (model == "elastic" or k == "linear")]
 DEFAULT_CASES = {("apic", "linear", 2, "none"), ("apic", "linear", 2, "elastic"),
                  ("apic", "linear", 3, "elastic"), ("rpic", "linear", 2, "elastic"),
-                 ("rpic", "linear", 3, "elastic"), ("apic", "cubic", 2, "elastic"),
+                 ("apic", "cubic", 2, "elastic"),
                  ("mls_mpm", "cubic", 2, "elastic")}
 
 
@@ -150,7 +155,7 @@ def test_angular_momentum_is_conserved_at_positive_dt(scheme_name, kernel, d, mo
         assert np.abs(t["v"][1, -1] - t["v"][0, -1]).max() > 1e-3
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", [2, pytest.param(3, marks=pytest.mark.slow)])  # 3D: test-all
 def test_elastic_particles_keep_J_equal_to_det_F(d):
     """J is det F after 100 steps (the tracked J <- (1 + dt tr grad v) J differs by ~1e-3 here);
     the weakly compressible fluid's tracked J is checked by the mpm88 reference in test_dynamics."""

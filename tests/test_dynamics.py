@@ -78,6 +78,7 @@ def zero_crossings(t: np.ndarray, u: np.ndarray) -> np.ndarray:
     return t[i] - u[i] * (t[i + 1] - t[i]) / (u[i + 1] - u[i])
 
 
+@pytest.mark.xdist_group("bar")  # with the amplitude test: one bar_tip("apic") run
 def test_vibrating_bar_period_matches_the_plane_strain_strip():
     """The first axial mode of a fixed-free bar has period T = 4 L / c. The bar is a thin strip of
     a plane-strain body: free to contract across its width, not along z, so sigma_yy = 0 and
@@ -96,6 +97,7 @@ def test_vibrating_bar_period_matches_the_plane_strain_strip():
     assert abs(period - expected) / expected < 0.015, (period, expected)
 
 
+@pytest.mark.xdist_group("bar")
 def test_vibrating_bar_keeps_its_amplitude_with_apic_not_pic():
     """Half the tip's peak-to-peak motion over the second full period, relative to the first:
     APIC keeps >= 90% (measured 0.991) while PIC's transfers damp the mode (measured 0.77), and so
@@ -125,8 +127,11 @@ FREE_CASES = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadrati
 AFFINE = ("apic", "rpic", "mls_mpm")
 # make test: one case per force form and velocity update (PIC with the linear kernel, FLIP, the blend,
 # APIC, MLS-MPM) in 2D and APIC in 3D; every case in make test-all
-FREE_DEFAULT = [("pic", "linear", 2), ("flip", "cubic", 2), ("pic_flip", "quadratic", 2),
-                ("apic", "quadratic", 2), ("mls_mpm", "cubic", 2), ("apic", "quadratic", 3)]
+# make test: PIC with the linear kernel (the dissipative reference), APIC in 2D and 3D (the classical
+# force with the affine P2G), MLS-MPM with the cubic kernel (its stress impulse); FLIP's increment is
+# free fall's and the numpy G2P reference's (test_references); the other cases in make test-all
+FREE_DEFAULT = [("pic", "linear", 2), ("apic", "quadratic", 2), ("mls_mpm", "cubic", 2),
+                ("apic", "quadratic", 3)]
 FREE_PARAMS = [pytest.param(c, id="{}-{}-{}d".format(*c), marks=() if c in FREE_DEFAULT else pytest.mark.slow)
                for c in FREE_CASES]
 FREE_STEPS = 100
@@ -160,10 +165,17 @@ def free_run(scheme_name: str, kernel: str, d: int) -> dict[str, np.ndarray]:
     material = MaterialParams(*(jnp.full(2, value) for value in (1000.0, 0.3, 400.0)))
     params = Params(jnp.asarray(gravity), material, SchemeParams(jnp.full(2, 0.97)))
     state = model.init(particles)
+    step = model.step_function()
 
     def run(params):
+        # a scan of the step and `observe` (the run loop, `solve`, compiles about half again as long;
+        # test_simulate checks it against stepping by hand)
+        def one(s, _):
+            s = step(s, params, dt)
+            return s, model.observe(s, params, dt)
+
         first = model.observe(state, params, dt)
-        rest = solve(state, params, dt, model, FREE_STEPS)[1]
+        rest = jax.lax.scan(one, state, None, length=FREE_STEPS)[1]
         return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
     diagnostics = jax.tree.map(np.asarray, jax.jit(jax.vmap(run))(params))
@@ -261,8 +273,10 @@ def test_colliding_disks_conserve_mass_and_momentum_every_step(scheme):
     assert d["elastic_energy"].max() > 1e-3 * d["kinetic_energy"][0]  # they did collide
 
 
-@pytest.mark.parametrize("scheme", ["flip", "apic", *(pytest.param(n, marks=pytest.mark.slow)
-                                                       for n in ("pic", "mls_mpm"))])
+# flip in make test (its increment's sign); apic, pic and mls_mpm in test-all (the free bodies'
+# P = P0 + M g t covers their gravity)
+@pytest.mark.parametrize("scheme", ["flip", *(pytest.param(n, marks=pytest.mark.slow)
+                                              for n in ("apic", "pic", "mls_mpm"))])
 def test_free_fall_accelerates_the_centre_of_mass_at_g(scheme):
     dt = 2e-4
     exp = experiment("falling_block", "boundary.kind=none", f"time.dt={dt}", "time.steps=40",

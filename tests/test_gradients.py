@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 
-import diffrax
 import equinox as eqx
 import h5py
 import jax
@@ -18,7 +17,7 @@ from jaxapic import SCHEMES, Grid, make_particles, make_scheme
 from jaxapic.app.build import build
 from jaxapic.app.cli import main
 from jaxapic.app.config import load_config
-from jaxapic.app.grad import experiment_objective, gradient, initial_values, objective_function
+from jaxapic.app.grad import experiment_objective, gradient, initial_values
 from jaxapic.app.options import ConfigError
 from jaxapic.materials import MATERIALS, FixedCorotated, MaterialParams, WeaklyCompressibleFluid
 from jaxapic.model import Model
@@ -36,9 +35,9 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
-# make test: one scheme per distinct derivative path in 2D (the affine P2G and classical force, the
-# MLS force, FLIP's increment, PolyPIC's modes); every scheme in 2D and 3D in make test-all
-CHECK_GRADS_DEFAULT = {("apic", 2), ("mls_mpm", 2), ("flip", 2), ("polypic", 2)}
+# make test: the two force forms in 2D (the affine P2G with the classical force, the MLS force); every
+# scheme in 2D and 3D (FLIP's increment, PolyPIC's modes, ...) in make test-all
+CHECK_GRADS_DEFAULT = {("apic", 2), ("mls_mpm", 2)}
 CHECK_GRADS = [pytest.param(name, d, marks=[] if (name, d) in CHECK_GRADS_DEFAULT else [pytest.mark.slow])
                for name in SCHEMES for d in (2, 3)]
 
@@ -75,34 +74,63 @@ def disks(*extra):
     return build(load_config("configs/colliding_disks.toml", [*SMALL_DISKS, *extra]))
 
 
-# apic in make test (the schemes' own derivatives are check_grads' above); every scheme in test-all
-@pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n == "apic" else [pytest.mark.slow])
-                                  for n in SCHEMES])
-def test_whole_run_gradient_matches_central_differences(name):
-    """60 steps through the impact, float64: E, the disks' velocity and dt, error < 1e-5."""
-    exp = disks(f"scheme.name={name}")
-    result = gradient(exp, "final_kinetic_energy", ["physics.youngs_modulus", "scene.velocity", "time.dt"],
-                      check=True)
+# The whole run of make test's gradient tests: 60 apic steps through the disks' impact, the distance to
+# target positions (the initial ones shifted by 0.01) by E, the disks' velocity and dt, reverse mode
+# with 3 checkpoints. The CLI test runs the same programs (`jaxapic grad`: loaded from the persistent
+# compilation cache, not compiled again).
+WHOLE_RUN_WRT = ["physics.youngs_modulus", "scene.velocity", "time.dt"]
+WHOLE_RUN_CHECKPOINTS = 3
+
+
+def shifted_target(exp) -> np.ndarray:
+    return np.asarray(exp.particles.x) + 0.01
+
+
+@pytest.fixture(scope="module")
+def whole_run():
+    """(experiment, reverse mode with central differences, forward mode) of the apic run above."""
+    exp = disks("scheme.name=apic")
+    reverse = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
+                       checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
+    forward = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp), mode="forward")
+    return exp, reverse, forward
+
+
+def check_against_central_differences(result):
     for key, err in result.relative_error.items():
         assert err < 1e-5, (key, result.grad[key], result.finite_difference[key])
     assert result.grad["physics.youngs_modulus"] != 0 and result.grad["time.dt"] != 0
 
 
-@pytest.mark.parametrize("checkpoints", [3, pytest.param(4, marks=pytest.mark.slow),
-                                         pytest.param(12, marks=pytest.mark.slow)])
-def test_checkpointing_and_forward_mode_give_the_same_gradient(checkpoints):
-    """Reverse mode through 12 steps with `checkpoints` checkpoints (3: steps are recomputed; 12:
-    every step stored) equals forward mode, which stores nothing, to 1e-11."""
-    exp = disks("scheme.name=pic_flip", "time.steps=12")
-    wrt = ["scheme.flip_ratio", "physics.poisson_ratio", "physics.gravity"]
-    values = initial_values(exp, wrt)
-    f = objective_function(exp, wrt, "final_angular_momentum", adjoint=diffrax.ForwardMode())
-    reference = jax.jacfwd(f)(values)
-    f = objective_function(exp, wrt, "final_angular_momentum",
-                           adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints))
-    g = jax.grad(f)(values)
-    for key in wrt:
-        np.testing.assert_allclose(g[key], reference[key], rtol=1e-11, atol=1e-15, err_msg=key)
+# apic in make test (the schemes' own derivatives are check_grads' above); every scheme in test-all
+@pytest.mark.xdist_group("whole_run")  # the three tests of the `whole_run` fixture on one worker
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n == "apic" else [pytest.mark.slow])
+                                  for n in SCHEMES])
+def test_whole_run_gradient_matches_central_differences(name, request):
+    """60 steps through the impact, float64: by E, the disks' velocity and dt, error < 1e-5
+    (measured <= 1e-8)."""
+    if name == "apic":
+        result = request.getfixturevalue("whole_run")[1]
+    else:
+        exp = disks(f"scheme.name={name}")
+        result = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
+                          checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
+    check_against_central_differences(result)
+
+
+@pytest.mark.parametrize("checkpoints", [WHOLE_RUN_CHECKPOINTS, pytest.param(4, marks=pytest.mark.slow),
+                                         pytest.param(60, marks=pytest.mark.slow)])
+@pytest.mark.xdist_group("whole_run")
+def test_checkpointing_and_forward_mode_give_the_same_gradient(whole_run, checkpoints):
+    """Reverse mode through the 60 steps with `checkpoints` checkpoints (3 or 4: steps are recomputed;
+    60: every step stored) equals forward mode, which stores nothing, to 1e-11."""
+    exp, reverse, forward = whole_run
+    if checkpoints != WHOLE_RUN_CHECKPOINTS:
+        reverse = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
+                           checkpoints=checkpoints)
+    np.testing.assert_allclose(reverse.value, forward.value, rtol=1e-13)
+    for key in WHOLE_RUN_WRT:
+        np.testing.assert_allclose(reverse.grad[key], forward.grad[key], rtol=1e-11, atol=1e-15, err_msg=key)
 
 
 @pytest.mark.slow  # make test-all: the parameters' gradients above take the same path through the loop
@@ -141,26 +169,29 @@ def test_objectives_are_the_numbers_of_the_output_file(tmp_path):
         np.testing.assert_allclose(value, want, rtol=1e-12, atol=1e-15, err_msg=objective)
 
 
-def test_grad_cli_prints_json_matching_the_api(tmp_path, capsys):
+@pytest.mark.xdist_group("whole_run")
+def test_grad_cli_prints_json_matching_the_api(whole_run, tmp_path, capsys):
+    """`jaxapic grad` with a target file, checkpoints and --check prints the API's value, gradient and
+    central differences (the whole run above; the same programs)."""
+    exp, api, _ = whole_run
     target = tmp_path / "target.h5"
-    exp = disks("time.steps=20")
     with h5py.File(target, "w") as f:
-        f["/particles/x"] = np.asarray(exp.particles.x) + 0.01
+        f["/particles/x"] = shifted_target(exp)
         f["/particles/v"] = np.zeros_like(np.asarray(exp.particles.x))
         f["/particles/mass"] = np.asarray(exp.particles.mass)
         f["/particles/volume"] = np.asarray(exp.particles.volume)
-    sets = [a for s in [*SMALL_DISKS, "time.steps=20"] for a in ("--set", s)]
+    sets = [a for s in [*SMALL_DISKS, "scheme.name=apic"] for a in ("--set", s)]
+    wrt = [a for key in WHOLE_RUN_WRT for a in ("--wrt", key)]
     code = main(["grad", "configs/colliding_disks.toml", *sets, "--objective", "target_positions", "--target",
-                 str(target), "--wrt", "scene.velocity", "--wrt", "time.dt", "--checkpoints", "5", "--check"])
+                 str(target), *wrt, "--checkpoints", str(WHOLE_RUN_CHECKPOINTS), "--check"])
     assert code == 0
     printed = json.loads(capsys.readouterr().out)
     assert set(printed) == {"objective", "value", "grad", "finite_difference", "relative_error"}
-    api = gradient(exp, "target_positions", ["scene.velocity", "time.dt"],
-                   target=np.asarray(exp.particles.x) + 0.01, checkpoints=5)
     assert printed["objective"] == "target_positions"
     np.testing.assert_allclose(printed["value"], api.value, rtol=1e-13)
-    np.testing.assert_allclose(printed["grad"]["scene.velocity"], api.grad["scene.velocity"], rtol=1e-12)
-    np.testing.assert_allclose(printed["grad"]["time.dt"], api.grad["time.dt"], rtol=1e-12)
+    for key in WHOLE_RUN_WRT:
+        np.testing.assert_allclose(printed["grad"][key], api.grad[key], rtol=1e-12, err_msg=key)
+        np.testing.assert_allclose(printed["finite_difference"][key], api.finite_difference[key], rtol=1e-12)
     assert max(printed["relative_error"].values()) < 1e-5
 
 
@@ -187,7 +218,9 @@ AT_REST = [("elastic", "fixed_corotated", "slip", 1.0, 2, "apic"),
            ("fluid_wc", "fixed_corotated", "separate", 1.5, 2, "apic"),
            ("elastic", "fixed_corotated", "sticky", 1.5, 3, "mls_mpm"),
            ("elastic", "neo_hookean", "separate", 1.5, 3, "apic")]
-AT_REST_SLOW = AT_REST[3:]  # the 3D cases (about 30 s each) in make test-all
+# make test: the classical force (apic) on a solid with free-slip walls and on the fluid with separate
+# walls; the MLS force, sticky walls and the 3D cases (about 30 s each) in make test-all
+AT_REST_SLOW = AT_REST[1:2] + AT_REST[3:]
 
 
 @pytest.mark.parametrize("model, material, boundary, stretch, d, name",
@@ -260,6 +293,7 @@ def test_gradient_noise_runs(tmp_path):
     assert len(rows) == 10 and all(np.isfinite(r["mean"]) for r in rows)
 
 
+@pytest.mark.slow  # about 23 s: locating the NaN re-runs the gradient op by op
 def test_a_non_finite_gradient_is_reported_with_where_it_arose():
     """sqrt of a quantity that is exactly 0 has an infinite derivative; times a zero tangent that is
     NaN. The error names the objective's key and a source line, it is not zeroed. (PIC without a

@@ -233,13 +233,20 @@ def test_stress_free_at_rest_with_finite_derivatives(name, d):
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_first_piola_matches_closed_forms(d):
+    """dψ/dF and τ = P F^T of the corotated and neo-Hookean materials against their closed forms (each
+    side jitted: op by op the 3D case compiled some 120 single-op programs)."""
     F = jnp.eye(d) + 0.2 * jax.random.normal(jax.random.key(7), (d, d))
     mu, lam = lame_parameters(MODERATE.youngs_modulus, MODERATE.poisson_ratio)
-    J, FinvT = jnp.linalg.det(F), jnp.linalg.inv(F).T
-    fcr = 2 * mu * (F - polar_rotation(F)) + lam * (J - 1) * J * FinvT
-    nh = mu * (F - FinvT) + lam * jnp.log(J) * FinvT
-    for material, P in ((FixedCorotated(), fcr), (NeoHookean(), nh)):
-        np.testing.assert_allclose(jax.grad(material.energy_density)(F, 1.0, MODERATE), P, rtol=1e-10)
-        np.testing.assert_allclose(material.kirchhoff_stress(F, 1.0, MODERATE), P @ F.T, rtol=1e-10)
-    tau = WeaklyCompressibleFluid().kirchhoff_stress(F, 0.9, MODERATE)
+
+    @jax.jit
+    def closed_forms(F):
+        J, FinvT = jnp.linalg.det(F), jnp.linalg.inv(F).T
+        return (2 * mu * (F - polar_rotation(F)) + lam * (J - 1) * J * FinvT,
+                mu * (F - FinvT) + lam * jnp.log(J) * FinvT)
+
+    for material, P in zip((FixedCorotated(), NeoHookean()), closed_forms(F), strict=True):
+        dpsi = jax.jit(jax.grad(material.energy_density))(F, 1.0, MODERATE)
+        np.testing.assert_allclose(dpsi, P, rtol=1e-10)
+        np.testing.assert_allclose(jax.jit(material.kirchhoff_stress)(F, 1.0, MODERATE), P @ F.T, rtol=1e-10)
+    tau = jax.jit(WeaklyCompressibleFluid().kirchhoff_stress)(F, 0.9, MODERATE)
     np.testing.assert_allclose(tau, 400.0 * (0.9 - 1) * np.eye(d), rtol=1e-12)

@@ -42,6 +42,10 @@ from jaxapic.schemes.asflip import ASFLIPParams
 from jaxapic.schemes.xpic import XPIC
 from jaxapic.state import Params
 
+# one pytest-xdist worker (make test's --dist loadgroup) runs this file's tests: they share cached
+# programs and fixtures, which another worker would compile again
+pytestmark = pytest.mark.xdist_group("new_schemes")
+
 GRID = GRIDS[2]
 TOL = 1e-12
 

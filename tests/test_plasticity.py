@@ -54,6 +54,10 @@ from jaxapic.physics.boundary import Boundary
 from jaxapic.schemes import APIC
 from jaxapic.state import Params
 
+# one pytest-xdist worker (make test's --dist loadgroup) runs this file's tests: they share cached
+# programs and fixtures, which another worker would compile again
+pytestmark = pytest.mark.xdist_group("plasticity")
+
 # --- numpy transcriptions ------------------------------------------------------------------------
 
 

@@ -29,6 +29,10 @@ from jaxapic.schemes import SchemeParams
 from jaxapic.schemes.polypic import MODES_KEY, PolyPIC, mode_indices
 from jaxapic.state import Params
 
+# one pytest-xdist worker (make test's --dist loadgroup) runs this file's tests: they share cached
+# programs and fixtures, which another worker would compile again
+pytestmark = pytest.mark.xdist_group("polypic")
+
 # (kernel, d, particles, grid); non-square grids with non-zero origins
 CASES = {
     "cubic-2d": ("cubic", 2, 12, jaxapic.Grid((11, 10), 0.1, (-0.3, 0.2))),

@@ -22,6 +22,8 @@ from jaxapic.materials import MATERIALS
 from jaxapic.schemes import SCHEMES
 
 TESTS = Path(__file__).resolve().parent
+# one pytest-xdist worker (make test's --dist loadgroup) runs the child process for every test here
+pytestmark = pytest.mark.xdist_group("registry")
 SCHEME_FILES = ["test_transfers.py", "test_angular_momentum.py"]
 MATERIAL_FILES = ["test_materials.py"]
 

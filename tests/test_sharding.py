@@ -25,6 +25,10 @@ import pytest
 from jaxapic.app.build import build
 from jaxapic.app.config import load_config
 
+# one pytest-xdist worker (make test's --dist loadgroup) runs this file's tests: they share cached
+# programs and fixtures, which another worker would compile again
+pytestmark = pytest.mark.xdist_group("two_devices")
+
 # test_sweep.py's disks (512 particles, 32 x 32, the linear kernel, frames every 10 steps) lower,
 # colliding at 5 (the stress: grid forces) and falling out of the grid under a strong gravity
 # (clamped from step 31 on)
@@ -149,6 +153,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jaxapic.app.build import build
 from jaxapic.app.config import load_config
+
 disks, out = json.loads(sys.argv[1]), sys.argv[2]
 MPM88 = ["grid.shape=[16,16]", "grid.dx=0.0625", "scene.count=256", "scene.particle_volume=0.0009765625",
          "time.dt=0.0016"]

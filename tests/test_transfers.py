@@ -322,8 +322,9 @@ def by_name_and_dimension(default: set):
             for name in jaxapic.SCHEMES for d in (2, 3)]
 
 
-# op-by-op dispatch compiles every primitive (some 8 s a case): apic in make test, the rest in test-all
-@pytest.mark.parametrize("name, grid", by_name_and_dimension({("apic", 2), ("polypic", 3)}))
+# op-by-op dispatch compiles every primitive (some 8 s a case, 17 s for polypic in 3D): apic in make
+# test, the rest in test-all
+@pytest.mark.parametrize("name, grid", by_name_and_dimension({("apic", 2)}))
 def test_jit_matches_eager(name, grid, cloud):
     """p2g and g2p give the same result jitted and run op by op (quadratic kernel only: op-by-op
     dispatch compiles every primitive)."""
