@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet --no-compile -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -17,11 +17,13 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python experiments/scheme_comparison.py --quick --out results/demo
 
+# PYTHONDONTWRITEBYTECODE emptied: where the environment sets it, every test process (two workers and the
+# children tests start) would compile jaxapic's and the tests' sources again (4 s of each collection)
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -q -m ''
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -n 2 --dist loadgroup -q -m ''
 
 BENCH_STAMP := $(VENV)/.installed-bench
 
