@@ -8,7 +8,7 @@ import pytest
 from jaxapic import KERNELS, SCHEMES
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
+@pytest.mark.slow  # make test-all
 def test_transfer_throughput_runs(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["transfer_throughput.py", "--cells", "16", "--repeats", "1",
                                       "--precision", "float64"])
@@ -18,7 +18,7 @@ def test_transfer_throughput_runs(monkeypatch, capsys):
     assert out.count("\n") == 2 + (len(SCHEMES) - 1) * len(KERNELS)
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
+@pytest.mark.slow  # make test-all
 def test_loop_overhead_runs(capsys):
     runpy.run_path("benchmarks/loop_overhead.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "3", "--repeats", "1", "--set", "grid.shape=[16,16]",
@@ -26,7 +26,7 @@ def test_loop_overhead_runs(capsys):
     assert "diffrax / scan = " in capsys.readouterr().out
 
 
-@pytest.mark.slow  # make test-all: make test keeps the make bench suite's smoke (below)
+@pytest.mark.slow  # make test-all
 def test_gradient_cost_runs(capsys):
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "4", "--checkpoints", "2", "--repeats", "1",
@@ -35,7 +35,7 @@ def test_gradient_cost_runs(capsys):
     assert "memory MB" in capsys.readouterr().out
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
+@pytest.mark.slow  # make test-all
 def test_fluid_step_runs(capsys):
     rows = runpy.run_path("benchmarks/fluid_step.py", run_name="bench")["main"](
         ["--cases", "2d", "--cells", "8", "--steps", "2", "--warmup", "1", "--repeats", "1"])
@@ -43,6 +43,7 @@ def test_fluid_step_runs(capsys):
     assert "pressure share" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # about 17 s: make test-all
 def test_benchmark_suite_runs_at_toy_sizes(tmp_path, capsys):
     """`make bench` without the peers (CI has no Taichi / Warp), at toy sizes; nothing is timed. Its
     one program compiles once: the sizes case in a subprocess, the schemes case loads it."""
@@ -85,7 +86,7 @@ def test_schemes_table_ratios(monkeypatch):
     assert [c.strip() for c in lines[2].strip("|").split("|")][4:] == ["", ""]
 
 
-@pytest.mark.slow  # make test-all: make test keeps the make bench suite's smoke (above)
+@pytest.mark.slow  # make test-all
 def test_profile_step_ranks_the_ops(capsys):
     per_step, stages = runpy.run_path("benchmarks/profile_step.py", run_name="bench")["main"](
         ["--particles", "64", "--cells", "16", "--steps", "1", "--top", "3"])

@@ -289,18 +289,34 @@ def test_free_fall_accelerates_the_centre_of_mass_at_g(scheme):
     np.testing.assert_array_equal(run.diagnostics["mass"], run.diagnostics["mass"][0])
 
 
+@functools.cache
+def leaving_the_grid():
+    """(experiment, run) of a block flying out of a grid with an awkward origin and spacing, no walls."""
+    exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "grid.shape=[32,32]",
+                     "grid.dx=0.07", "grid.origin=[-1.3,-1.3]", "scene.lo=[-0.5,-0.5]", "scene.hi=[0.2,0.2]",
+                     "time.dt=0.015", "time.steps=80", "scene.velocity=[-3.0,-3.0]")
+    return exp, exp.run()
+
+
+@pytest.mark.xdist_group("leaving_the_grid")  # with the test below: one run
 def test_particles_leaving_the_grid_are_clamped_and_counted():
-    exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "time.dt=5e-3",
-                     "time.steps=60", "scene.velocity=[0.0,-3.0]")
-    run = exp.run()
+    exp, run = leaving_the_grid()
     counts = run.diagnostics["out_of_domain"]
     assert counts[0] == 0 and counts.sum() > 0
-    lo = exp.grid.lower[1] + 0.5 * exp.grid.dx
-    assert np.all(np.asarray(run.particles.x)[:, 1] >= lo)
+    lo = exp.grid.lower + 0.5 * exp.grid.dx
+    assert np.all(np.asarray(run.particles.x) >= lo)
 
 
+# the program of test_sweep.py's runs (32 x 32 disks, the linear kernel, frames every 10 steps, diagnostics
+# every 5): loaded from the tests' compilation cache where that worker compiled it
+DISKS32 = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
+           "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.steps=60", "time.save_every=10",
+           "scheme.kernel=linear"]
+
+
+@pytest.mark.xdist_group("disks32")
 def test_same_config_and_seed_give_identical_files(tmp_path):
-    args = ["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in SMALL_DISKS), [])]
+    args = ["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in DISKS32), [])]
     assert main([*args, "--out", str(tmp_path / "a.h5")]) == 0
     assert main([*args, "--out", str(tmp_path / "b.h5")]) == 0
     with h5py.File(tmp_path / "a.h5") as a, h5py.File(tmp_path / "b.h5") as b:
@@ -373,7 +389,7 @@ CONFIGS = sorted(Path("configs").glob("*.toml"))
 
 # make test runs a few steps of two small scenes (every config is validated by test_config; 2D and 3D,
 # collocated and MAC runs are other tests'); every config in make test-all
-RUN_DEFAULT = {"box", "falling_block"}
+RUN_DEFAULT = {"falling_block"}  # the 3D elastic block through the run loop; the rest in test-all
 
 
 @pytest.mark.parametrize("path", [p if p.stem in RUN_DEFAULT else pytest.param(p, marks=pytest.mark.slow)
@@ -461,22 +477,21 @@ def test_cfl_guard_uses_the_fastest_wave():
         resolve_dt(2 * 0.01 / 20.0, 0.4, False, model, params, p)
 
 
+@pytest.mark.xdist_group("leaving_the_grid")
 def test_clamped_particles_stay_valid_initial_states():
     """After clamping, every particle still passes the initial-state check (no stencil node
     outside the grid through rounding), on a grid with an awkward origin and spacing."""
     from jaxapic.app.scenes import check_initial_state
 
-    exp = experiment("falling_block", "boundary.kind=none", "physics.model=none", "grid.shape=[32,32]",
-                     "grid.dx=0.07", "grid.origin=[-1.3,-1.3]", "scene.lo=[-0.5,-0.5]", "scene.hi=[0.2,0.2]",
-                     "time.dt=0.015", "time.steps=80", "scene.velocity=[-3.0,-3.0]")
-    run = exp.run()
+    exp, run = leaving_the_grid()
     assert run.diagnostics["out_of_domain"].sum() > 0
     check_initial_state(run.particles, exp.grid, exp.scheme.kernel, "final state")
 
 
+@pytest.mark.xdist_group("disks32")
 def test_stored_config_records_the_dt_used(tmp_path):
     out = tmp_path / "auto.h5"
-    assert main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in SMALL_DISKS), []),
+    assert main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in DISKS32), []),
                  "--set", "time.steps=2", "--out", str(out)]) == 0
     with h5py.File(out) as f:
         path = tmp_path / "stored.toml"

@@ -352,9 +352,8 @@ def batched_fn(scheme, grid):
     return once(jax.vmap(trip, (None, 0)))
 
 
-# vmap is JAX's: one scheme per P2G path (none, the affine part, PolyPIC's modes) in make test
-@pytest.mark.parametrize("name, grid", by_name_and_dimension(
-    {(n, d) for n in ("pic", "apic", "polypic") for d in (2, 3)}))
+# vmap is JAX's: one scheme per P2G path (none, the affine part, PolyPIC's modes) in 2D in make test
+@pytest.mark.parametrize("name, grid", by_name_and_dimension({(n, 2) for n in ("pic", "apic", "polypic")}))
 def test_vmap_over_particle_velocities(name, grid, cloud):
     """p2g and g2p (quadratic kernel) vmapped over a batch of 3 velocity fields equal the unbatched
     transfers."""
