@@ -108,7 +108,7 @@ def check_against_central_differences(result):
                                   for n in SCHEMES])
 def test_whole_run_gradient_matches_central_differences(name, request):
     """60 steps through the impact, float64: by E, the disks' velocity and dt, error < 1e-5
-    (measured <= 1e-8)."""
+    (measured for apic: 7e-10, 2.9e-9, 2.7e-9)."""
     if name == "apic":
         result = request.getfixturevalue("whole_run")[1]
     else:
@@ -123,7 +123,8 @@ def test_whole_run_gradient_matches_central_differences(name, request):
 @pytest.mark.xdist_group("whole_run")
 def test_checkpointing_and_forward_mode_give_the_same_gradient(whole_run, checkpoints):
     """Reverse mode through the 60 steps with `checkpoints` checkpoints (3 or 4: steps are recomputed;
-    60: every step stored) equals forward mode, which stores nothing, to 1e-11."""
+    60: every step stored) equals forward mode, which stores nothing, to 1e-11 (measured with 3:
+    <= 1e-15 of each gradient's largest component)."""
     exp, reverse, forward = whole_run
     if checkpoints != WHOLE_RUN_CHECKPOINTS:
         reverse = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
@@ -286,7 +287,7 @@ def test_inverse_youngs_modulus_converges_at_full_resolution(tmp_path):
     assert history[-1]["relative error"] < 0.01 and history[-1]["iteration"] <= 200
 
 
-@pytest.mark.slow  # make test-all: keeps make test under its 10-minute budget
+@pytest.mark.slow  # make test-all
 def test_optimized_initial_velocity_is_the_ballistic_answer(tmp_path):
     result = _experiment("optimize_initial_velocity")["main"](["--out", str(tmp_path), "--steps", "120"])
     assert result["distance"] < 1e-10
