@@ -29,11 +29,12 @@ MATERIAL_FILES = ["test_materials.py"]
 
 
 def plugin_env() -> dict:
-    """The environment of a subprocess that imports the plugin: tests/ on the path, and without the
-    xdist run id, so that the subprocess's pytest session does not share (and at its end delete) the
-    compilation cache of this run (conftest.py)."""
-    env = {k: v for k, v in os.environ.items() if k != "PYTEST_XDIST_TESTRUNUID"}
-    return {**env, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    """The environment of a subprocess that imports the plugin: tests/ on the path, the run's
+    compilation cache inherited (conftest.py: the child does not own it, so it leaves it in place),
+    and no jaxtyping hook (5 s of instrumenting jaxapic at import; what the child checks is which
+    tests are collected and the toy's numbers)."""
+    return {**os.environ, "JAXAPIC_TYPECHECK": "0",
+            "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
 
 
 def run_plugin_child(run: bool) -> dict:
