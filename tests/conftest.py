@@ -79,6 +79,14 @@ def pytest_sessionfinish(session):
     if _OWNS_CACHE:  # the controller, after every worker is done
         shutil.rmtree(COMPILATION_CACHE, ignore_errors=True)
 
+# The 32 x 32 colliding disks (512 particles, the linear kernel: the State carries B_p) with frames every
+# 10 steps and diagnostics every 5, as --set overrides of configs/colliding_disks.toml: one compiled run
+# loop serves the runs of test_sweep, test_resume, test_simulate, test_dynamics, test_gradients and
+# test_sharding, which add only traced values (the step count, dt, E, where the disks start), so a
+# worker loads it from the test run's compilation cache instead of compiling it again.
+DISKS32 = ["grid.shape=[32,32]", "grid.dx=0.03125", "scheme.kernel=linear", "scene.center_a=[0.34,0.5]",
+           "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.save_every=10", "time.diagnostics_every=5"]
+
 # Non-square grids with non-zero origins, so axis-order and origin mistakes show.
 GRIDS = {
     2: jaxapic.Grid((16, 13), 0.1, (-0.3, 0.2)),

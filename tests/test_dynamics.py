@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import DISKS32
 
 from jaxapic import SCHEMES, Grid, make_particles, make_scheme, sample_ball
 from jaxapic.app.build import build
@@ -307,16 +308,13 @@ def test_particles_leaving_the_grid_are_clamped_and_counted():
     assert np.all(np.asarray(run.particles.x) >= lo)
 
 
-# the program of test_sweep.py's runs (32 x 32 disks, the linear kernel, frames every 10 steps, diagnostics
-# every 5): loaded from the tests' compilation cache where that worker compiled it
-DISKS32 = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
-           "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.steps=60", "time.save_every=10",
-           "scheme.kernel=linear"]
+# conftest's DISKS32: the program of test_sweep.py's runs, loaded from the tests' compilation cache
+RUN_DISKS = [*DISKS32, "time.steps=60"]
 
 
 @pytest.mark.xdist_group("disks32")
 def test_same_config_and_seed_give_identical_files(tmp_path):
-    args = ["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in DISKS32), [])]
+    args = ["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in RUN_DISKS), [])]
     assert main([*args, "--out", str(tmp_path / "a.h5")]) == 0
     assert main([*args, "--out", str(tmp_path / "b.h5")]) == 0
     with h5py.File(tmp_path / "a.h5") as a, h5py.File(tmp_path / "b.h5") as b:
@@ -325,8 +323,14 @@ def test_same_config_and_seed_give_identical_files(tmp_path):
                 np.testing.assert_array_equal(a[group][name][()], b[group][name][()])
 
 
+# 512 particles of configs/mpm88.toml, one frame at the end: the float64 run loop is the reference test's
+MPM88_SMALL = ["scene.count=512", "time.save_every=900"]
+
+
+@pytest.mark.xdist_group("mpm88")  # with the reference test below: its float64 program
 def test_mpm88_float32_agrees_with_float64():
-    runs = {p: experiment("mpm88", f"precision={p}", "time.steps=100").run() for p in ("float32", "float64")}
+    runs = {p: experiment("mpm88", *MPM88_SMALL, f"precision={p}", "time.steps=100").run()
+            for p in ("float32", "float64")}
     x32, x64 = (runs[p].frames["x"][-1] for p in ("float32", "float64"))
     assert x32.dtype == np.float32
     assert np.max(np.abs(x32 - x64)) < 1e-4  # about 1% of a cell (dx = 1/128)
@@ -450,10 +454,11 @@ def mpm88_reference(x, v, steps, n_grid=128, dt=2e-4, E=400.0, gravity=9.8, boun
     return x, v, C, J
 
 
+@pytest.mark.xdist_group("mpm88")
 def test_mpm88_config_reproduces_the_published_algorithm():
     """configs/mpm88.toml is mpm88 step for step: same particles, same 900 steps, same state."""
     steps = 900
-    exp = experiment("mpm88", "scene.count=512", f"time.steps={steps}", f"time.save_every={steps}")
+    exp = experiment("mpm88", *MPM88_SMALL, f"time.steps={steps}")
     x0, v0 = (np.asarray(a) for a in (exp.particles.x, exp.particles.v))
     run = exp.run()
     x, v, C, J = mpm88_reference(x0, v0, steps)
@@ -491,7 +496,7 @@ def test_clamped_particles_stay_valid_initial_states():
 @pytest.mark.xdist_group("disks32")
 def test_stored_config_records_the_dt_used(tmp_path):
     out = tmp_path / "auto.h5"
-    assert main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in DISKS32), []),
+    assert main(["run", "configs/colliding_disks.toml", *sum((["--set", s] for s in RUN_DISKS), []),
                  "--set", "time.steps=2", "--out", str(out)]) == 0
     with h5py.File(out) as f:
         path = tmp_path / "stored.toml"

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import DISKS32
 from jax.test_util import check_grads
 
 from jaxapic import SCHEMES, Grid, make_particles, make_scheme
@@ -152,17 +153,16 @@ def test_gradient_with_respect_to_the_initial_particles():
                                    err_msg=field)
 
 
-# the program of test_sweep.py's runs (the linear kernel, frames every 10 steps, diagnostics every 5)
-DISKS32 = [*SMALL_DISKS, "scheme.kernel=linear", "time.save_every=10", "time.diagnostics_every=5",
-           "time.steps=30"]
+# conftest's DISKS32: the program of test_sweep.py's runs
+OBJECTIVE_RUN = [*DISKS32, "time.steps=30"]
 
 
 @pytest.mark.xdist_group("disks32")  # the CLI run loads test_sweep.py's compiled loop
 def test_objectives_are_the_numbers_of_the_output_file(tmp_path):
     out = tmp_path / "run.h5"
-    sets = [a for s in DISKS32 for a in ("--set", s)]
+    sets = [a for s in OBJECTIVE_RUN for a in ("--set", s)]
     assert main(["run", "configs/colliding_disks.toml", *sets, "--out", str(out), "--quiet"]) == 0
-    exp = build(load_config("configs/colliding_disks.toml", DISKS32))
+    exp = build(load_config("configs/colliding_disks.toml", OBJECTIVE_RUN))
     with h5py.File(out) as f:
         ke, L = f["diagnostics/kinetic_energy"][-1], f["diagnostics/angular_momentum"][-1]
         x, m = f["frames/x"][-1], f["state/particles/mass"][()]

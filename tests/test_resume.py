@@ -16,6 +16,7 @@ import h5py
 import jax
 import numpy as np
 import pytest
+from conftest import DISKS32
 
 from jaxapic.app.cli import main
 from jaxapic.app.runfiles import IncompleteRunError, read_group, read_run
@@ -63,9 +64,7 @@ def _datasets(path):
 # diagnostics every 5 steps: the cut file's rows past its checkpoint are found by /diagnostics/step.
 # The program of test_sweep.py's single runs (frames every 10 steps, diagnostics every 5, 32 x 32, the
 # linear kernel: the State carries B_p)
-DISKS = ["time.steps=47", "time.save_every=10", "time.diagnostics_every=5", "grid.shape=[32,32]",
-         "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]", "scene.radius=0.14",
-         "scheme.kernel=linear"]
+DISKS = [*DISKS32, "time.steps=47"]
 # an incompressible run: its State carries the pressure solve's stats as well (the program of
 # test_fluid.py's deterministic-files test: frames every 10 steps, 33 x 17)
 SLOSHING = ["time.steps=47", "time.save_every=10", "grid.shape=[33,17]", "grid.dx=0.03125"]

@@ -21,6 +21,7 @@ import h5py
 import jax
 import numpy as np
 import pytest
+from conftest import DISKS32
 
 from jaxapic.app.build import build
 from jaxapic.app.config import load_config
@@ -32,9 +33,8 @@ pytestmark = pytest.mark.xdist_group("two_devices")
 # test_sweep.py's disks (512 particles, 32 x 32, the linear kernel, frames every 10 steps) lower,
 # colliding at 5 (the stress: grid forces) and falling out of the grid under a strong gravity
 # (clamped from step 31 on)
-DISKS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scheme.kernel=linear", "scene.center_a=[0.34,0.25]",
-         "scene.center_b=[0.66,0.25]", "scene.radius=0.14", "time.save_every=10", "time.diagnostics_every=5",
-         "time.steps=40", "scene.velocity=[5.0,0.0]", "physics.gravity=[0.0,-2000.0]"]
+DISKS = [*DISKS32, "scene.center_a=[0.34,0.25]", "scene.center_b=[0.66,0.25]", "time.steps=40",
+         "scene.velocity=[5.0,0.0]", "physics.gravity=[0.0,-2000.0]"]
 # test_cli.py's rotating disk (208 particles, 16 x 16, frames every 6 steps, records every 3)
 ROTATING = ["grid.shape=[16,16]", "grid.dx=0.0625", "time.steps=14", "time.save_every=6"]
 STEPS = ["0.001", "0.002", "0.003"]  # time.dt of the sweep

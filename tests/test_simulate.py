@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import DISKS32
 
 import jaxapic.loop as simulate_module
 from jaxapic import Grid, SchemeParams, make_particles, make_scheme, particle_diagnostics, sample_ball
@@ -102,8 +103,7 @@ def test_new_flip_ratio_does_not_recompile(monkeypatch):
 
 
 # test_sweep.py's disks: frames every 10 steps, diagnostics every 5
-DISKS = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
-         "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.save_every=10", "scheme.kernel=linear"]
+DISKS = DISKS32
 
 
 @pytest.mark.xdist_group("disks32")  # the worker of test_sweep.py's runs (make test's --dist loadgroup)

@@ -16,6 +16,7 @@ import csv
 import h5py
 import numpy as np
 import pytest
+from conftest import DISKS32
 
 from jaxapic.app.build import build
 from jaxapic.app.cli import main
@@ -27,9 +28,7 @@ pytestmark = pytest.mark.xdist_group("disks32")
 
 CONFIG = "configs/colliding_disks.toml"
 # diagnostics every 5 steps: batches and single runs record the same steps
-SMALL = ["time.diagnostics_every=5", "grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]",
-         "scene.center_b=[0.66,0.5]", "scene.radius=0.14", "time.steps=60", "time.save_every=10",
-         "scheme.kernel=linear"]
+SMALL = [*DISKS32, "time.steps=60"]
 SETS = sum((["--set", s] for s in SMALL), [])
 LENGTHS = ["40", "60"]  # time.steps
 MODULI = ["500", "800", "1000"]  # 1000: the config's own
