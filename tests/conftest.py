@@ -53,6 +53,11 @@ COMPILATION_CACHE = Path(os.environ["JAXAPIC_TEST_COMPILATION_CACHE"])
 jax.config.update("jax_compilation_cache_dir", str(COMPILATION_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# and for every child process a test starts (a `python -m jaxapic`, a killed run, two host devices):
+# it loads what this run compiled, and the other way round
+os.environ.update(JAX_COMPILATION_CACHE_DIR=str(COMPILATION_CACHE),
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

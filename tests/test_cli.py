@@ -7,7 +7,6 @@ that of test_diagnostics_every.py's runs with records every 3 steps.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import tomllib
@@ -266,10 +265,7 @@ def test_python_dash_m(tmp_path):
     args = ["run", "configs/rotating_disk.toml", *SMALL, *sets("devices=1"), "--quiet"]
     assert main([*args, "--out", str(tmp_path / "here.h5")]) == 0
     out = tmp_path / "m.h5"
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     result = subprocess.run([sys.executable, "-m", "jaxapic", *args, "--out", str(out)], capture_output=True,
-                            text=True, check=False, env=env)
+                            text=True, check=False)
     assert result.returncode == 0, result.stderr
     assert f"wrote {out}" in result.stdout and out.exists()

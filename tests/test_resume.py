@@ -2,18 +2,17 @@
 incomplete, and ``jaxapic run --resume`` finishes it bit for bit as the uninterrupted run.
 
 The killed child loads the run this process compiled just before from the test run's persistent
-compilation cache (`child_env`), and the configs are those of other tests (the 32 x 32 disks of
-test_sweep.py, the 33 x 17 tank of test_fluid.py), so a case compiles its run at most once.
+compilation cache (its environment: tests/conftest.py), and the configs are those of other tests (the
+32 x 32 disks of test_sweep.py, the 33 x 17 tank of test_fluid.py), so a case compiles its run at
+most once.
 """
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
 import h5py
-import jax
 import numpy as np
 import pytest
 from conftest import DISKS32
@@ -48,14 +47,6 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
-def child_env() -> dict:
-    """This environment (XLA_FLAGS with optimisation level 0, EQX_ON_ERROR: tests/conftest.py) and the
-    test run's persistent compilation cache, for a child process."""
-    return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
-
-
 def _datasets(path):
     with h5py.File(path) as f:
         return read_group(f), dict(f.attrs)
@@ -82,7 +73,7 @@ def test_resume_after_kill_is_bit_identical(tmp_path, capsys, config, settings, 
     assert main([*args, "--out", str(full)]) == 0
     cut = tmp_path / "cut.h5"
     child = subprocess.run([sys.executable, "-c", KILLER, where, str(k), *args, "--out", str(cut)],
-                           capture_output=True, text=True, check=False, env=child_env())
+                           capture_output=True, text=True, check=False)
     assert child.returncode == -9, child.stderr  # killed, not finished
     with h5py.File(cut) as f:
         assert not f.attrs["complete"]

@@ -18,7 +18,6 @@ import subprocess
 import sys
 
 import h5py
-import jax
 import numpy as np
 import pytest
 from conftest import DISKS32
@@ -87,13 +86,10 @@ runpy.run_module("jaxapic", run_name="__main__", alter_sys=True)
 
 
 def child_env(devices: int) -> dict:
-    """This environment with `devices` host devices added to XLA_FLAGS (its optimisation level 0 kept)
-    and the test run's persistent compilation cache."""
+    """This environment (the test run's compilation cache and XLA_FLAGS: tests/conftest.py) with
+    `devices` host devices added to XLA_FLAGS."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
-    return {**os.environ, "XLA_FLAGS": flags,
-            "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return {**os.environ, "XLA_FLAGS": flags}
 
 
 def run_child(code: str, *args: str) -> tuple[str, dict]:
