@@ -87,13 +87,18 @@ def shifted_target(exp) -> np.ndarray:
     return np.asarray(exp.particles.x) + 0.01
 
 
+def whole_run_gradient(exp, **options):
+    """`gradient` of the distance to `shifted_target` by WHOLE_RUN_WRT (`options`: its mode, checkpoints,
+    check)."""
+    return gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp), **options)
+
+
 @pytest.fixture(scope="module")
 def whole_run():
     """(experiment, reverse mode with central differences, forward mode) of the apic run above."""
     exp = disks("scheme.name=apic")
-    reverse = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
-                       checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
-    forward = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp), mode="forward")
+    reverse = whole_run_gradient(exp, checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
+    forward = whole_run_gradient(exp, mode="forward")
     return exp, reverse, forward
 
 
@@ -114,8 +119,7 @@ def test_whole_run_gradient_matches_central_differences(name, request):
         result = request.getfixturevalue("whole_run")[1]
     else:
         exp = disks(f"scheme.name={name}")
-        result = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
-                          checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
+        result = whole_run_gradient(exp, checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
     check_against_central_differences(result)
 
 
@@ -128,8 +132,7 @@ def test_checkpointing_and_forward_mode_give_the_same_gradient(whole_run, checkp
     <= 1e-15 of each gradient's largest component)."""
     exp, reverse, forward = whole_run
     if checkpoints != WHOLE_RUN_CHECKPOINTS:
-        reverse = gradient(exp, "target_positions", WHOLE_RUN_WRT, target=shifted_target(exp),
-                           checkpoints=checkpoints)
+        reverse = whole_run_gradient(exp, checkpoints=checkpoints)
     np.testing.assert_allclose(reverse.value, forward.value, rtol=1e-13)
     for key in WHOLE_RUN_WRT:
         np.testing.assert_allclose(reverse.grad[key], forward.grad[key], rtol=1e-11, atol=1e-15, err_msg=key)
