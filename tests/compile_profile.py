@@ -18,13 +18,16 @@ EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
           "/jax/core/compile/backend_compile_duration": "compile"}
 _current = collections.Counter()
 _rows: list[dict] = []
+_functions: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
 
-def _on_duration(event: str, seconds: float, **_):
+def _on_duration(event: str, seconds: float, fun_name: str = "?", **_):
     if event in EVENTS:
         _current[EVENTS[event]] += seconds
+        _functions[fun_name][EVENTS[event]] += seconds
         if event.endswith("backend_compile_duration"):
             _current["compiles"] += 1
+            _functions[fun_name]["compiles"] += 1
 
 
 def _on_event(event: str, **_):
@@ -54,3 +57,9 @@ def pytest_sessionfinish(session):
         writer = csv.DictWriter(f, ["test", "wall", "trace", "lower", "compile", "compiles", "cache_hits"])
         writer.writeheader()
         writer.writerows(_rows)
+    name = f"compile-profile-functions-{worker}.csv" if worker else "compile-profile-functions.csv"
+    with open(name, "w", newline="") as f:
+        writer = csv.DictWriter(f, ["function", "trace", "lower", "compile", "compiles"])
+        writer.writeheader()
+        writer.writerows({"function": k, **{c: v[c] for c in ("trace", "lower", "compile", "compiles")}}
+                         for k, v in sorted(_functions.items(), key=lambda kv: -sum(kv[1].values())))
