@@ -1,5 +1,5 @@
 """One timed benchmark case: a config (with ``--set`` overrides) run through jaxapic's own loop
-(``loop.solve``: the step, the diagnostics every ``time.diagnostics_every`` steps and the
+(``loop.advance_core``: the step, the diagnostics every ``time.diagnostics_every`` steps and the
 particles split over the host's cores, what ``jaxapic run`` executes).
 
 The loop of `steps` steps is compiled once (``lower().compile()``, timed apart), run once to warm
@@ -32,7 +32,7 @@ start_host_devices(os.cpu_count() or 1)
 
 from jaxapic.app.build import Experiment, build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
-from jaxapic.loop import solve  # noqa: E402
+from jaxapic.loop import advance_core  # noqa: E402
 
 # dt of configs/mpm88.toml at dx = 1/128; it scales with dx so the CFL number stays the same
 MPM88_DX, MPM88_DT = 1.0 / 128, 2e-4
@@ -59,7 +59,7 @@ def elastic_block_3d(particles: int, cells: int, precision: str = "float32") -> 
 def loop(exp: Experiment, steps: int):
     """`jaxapic run`'s loop: the step and the diagnostics every ``time.diagnostics_every`` steps, the
     particles split over ``exp.particle_devices``."""
-    return jax.jit(partial(solve, model=exp.model, length=steps,
+    return jax.jit(partial(advance_core, model=exp.model, length=steps,
                            diagnostics_every=exp.config.time.diagnostics_every, devices=exp.particle_devices))
 
 

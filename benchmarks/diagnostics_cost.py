@@ -3,10 +3,10 @@
 The mpm88 case (configs/mpm88.toml through ``benchmarks.cases.mpm88``, float32 state, x64 enabled
 so the diagnostics are float64, as ``jaxapic run`` does) at each size, `--steps` steps of:
 
-    step only          the bare step in a ``lax.fori_loop``: no diffrax, no diagnostics
-    plain k = 1        ``solve(diagnostics_every=None)``: one plain step per solver step (gradients')
-    k, no diagnostics  ``solve(diagnostics_every=k, save=time)``: the loop of k steps per record
-    k                  ``solve(diagnostics_every=k)``: what ``jaxapic run`` executes
+    step only          the bare step in a ``lax.fori_loop``: no diagnostics
+    plain k = 1        ``solve``: diffrax, one step per solver step, recorded (gradients' loop)
+    k, no diagnostics  ``advance_core(diagnostics_every=k, save=time)``: the loop of k steps per record
+    k                  ``advance_core(diagnostics_every=k)``: what ``jaxapic run`` executes
 
 for k in 1, 2, 5, 10, 20, 50. Each loop is compiled apart (``lower().compile()``), run once to
 warm up, then all are run `--repeats` times interleaved with ``block_until_ready``; medians.
@@ -33,7 +33,7 @@ from benchmarks.cases import mpm88  # noqa: E402
 from jaxapic.app.build import Experiment, build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
 from jaxapic.app.reports import markdown_table  # noqa: E402
-from jaxapic.loop import solve  # noqa: E402
+from jaxapic.loop import advance_core, solve  # noqa: E402
 
 EVERY = (1, 2, 5, 10, 20, 50)
 
@@ -41,13 +41,12 @@ EVERY = (1, 2, 5, 10, 20, 50)
 def loops(exp: Experiment, steps: int) -> dict:
     """name -> f(state, params, dt), the cases of the module docstring."""
     step = exp.model.step_function()
-    run = partial(solve, model=exp.model,
-                  length=steps)
+    run = partial(advance_core, model=exp.model, length=steps)
 
     def bare(state, params, dt):
         return jax.lax.fori_loop(0, steps, lambda i, s: step(s, params, dt), state)
 
-    cases = {"step only": bare, "plain k = 1": partial(run, diagnostics_every=None)}
+    cases = {"step only": bare, "plain k = 1": partial(solve, model=exp.model, length=steps)}
     for k in EVERY:
         cases[f"{k}, no diagnostics"] = partial(run, diagnostics_every=k, save=lambda s: s.time)
         cases[f"{k}"] = partial(run, diagnostics_every=k)

@@ -1,10 +1,13 @@
-"""Forward cost of the diffrax time loop against a plain ``lax.scan`` of the same step.
+"""Forward cost of jaxapic's two time loops against a plain ``lax.scan`` of the same step.
 
-jaxapic's one time loop is ``loop.solve`` (``diffrax.diffeqsolve`` with `StepSolver`,
-``SaveAt(steps=True, fn=observe)``), so that gradients get diffrax's checkpointed adjoint. This
-measures what that costs a forward run: both loops take the same steps and record the same
-diagnostics; each is compiled once (timed apart), then run ``--repeats`` times interleaved, with
-``block_until_ready``; medians, min and max are reported with the ratio diffrax / scan.
+Runs and sweeps go through runs' loop (``loop.advance_core``: a ``lax.fori_loop`` over the
+records, each a while loop of k steps then ``observe``), gradients through ``loop.solve``
+(``diffrax.diffeqsolve`` with `StepSolver`, ``SaveAt(steps=True, fn=observe)``), for diffrax's
+checkpointed adjoint. This measures what each costs a forward run with the diagnostics recorded
+every step (k = 1): all three take the same steps and record the same diagnostics. Each is built
+once from cleared caches, its tracing, lowering and XLA compile timed apart; then all are run
+``--repeats`` times interleaved, with ``block_until_ready``; medians, min and max, and the ratios
+to the scan.
 
     python benchmarks/loop_overhead.py [--config configs/mpm88.toml] [--steps 200] [--repeats 7]
 """
@@ -22,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxapic.app.build import build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
-from jaxapic.loop import solve  # noqa: E402
+from jaxapic.loop import advance_core, solve  # noqa: E402
 
 
 def scan_loop(state, params, dt, exp, length):
@@ -36,8 +39,15 @@ def scan_loop(state, params, dt, exp, length):
     return jax.lax.scan(one, state, None, length)
 
 
+def runs_loop(state, params, dt, exp, length):
+    return advance_core(state, params, dt, exp.model, length)
+
+
 def diffrax_loop(state, params, dt, exp, length):
     return solve(state, params, dt, exp.model, length)
+
+
+LOOPS = (("scan", scan_loop), ("runs' loop", runs_loop), ("diffrax", diffrax_loop))
 
 
 def main(argv=None):
@@ -49,25 +59,32 @@ def main(argv=None):
     args = parser.parse_args(argv)
     exp = build(load_config(args.config, args.set))
     state = exp.initial_state()
-    loops = {name: jax.jit(partial(f, exp=exp, length=args.steps))
-             for name, f in (("scan", scan_loop), ("diffrax", diffrax_loop))}
-    compiled, times = {}, {name: [] for name in loops}
-    for name, f in loops.items():
+    inputs = (state, exp.params, exp.dt)
+    compiled, build_s, times = {}, {}, {name: [] for name, _ in LOOPS}
+    for name, f in LOOPS:
+        f = jax.jit(partial(f, exp=exp, length=args.steps))
+        jax.clear_caches()  # no loop reuses another's traces of the step's inner functions
         start = time.perf_counter()
-        compiled[name] = f.lower(state, exp.params, exp.dt).compile()
-        print(f"{name:8s} compile {time.perf_counter() - start:.2f} s")
+        traced = f.trace(*inputs)
+        traced_at = time.perf_counter()
+        lowered = traced.lower()
+        lowered_at = time.perf_counter()
+        compiled[name] = lowered.compile()
+        build_s[name] = (traced_at - start, lowered_at - traced_at, time.perf_counter() - lowered_at)
+        jax.block_until_ready(compiled[name](*inputs))  # warm up
     for _ in range(args.repeats):
         for name, f in compiled.items():
             start = time.perf_counter()
-            jax.block_until_ready(f(state, exp.params, exp.dt))
+            jax.block_until_ready(f(*inputs))
             times[name].append(time.perf_counter() - start)
     print(f"{args.config} ({exp.particles.num} particles, {exp.config.precision}), {args.steps} steps, "
-          f"{jax.devices()[0].platform}, median of {args.repeats} (min, max):")
+          f"{jax.devices()[0].platform}, median of {args.repeats} (min, max); trace, lower, compile s:")
     med = {name: statistics.median(t) for name, t in times.items()}
     for name, t in times.items():
-        print(f"  {name:8s} {med[name] * 1e3:9.1f} ms ({min(t) * 1e3:.1f}, {max(t) * 1e3:.1f})  "
-              f"{args.steps / med[name]:8.0f} steps/s")
-    print(f"  diffrax / scan = {med['diffrax'] / med['scan']:.3f}")
+        trace, lower, xla = build_s[name]
+        print(f"  {name:10s} {med[name] * 1e3:9.1f} ms ({min(t) * 1e3:.1f}, {max(t) * 1e3:.1f})  "
+              f"{args.steps / med[name]:8.0f} steps/s  x{med[name] / med['scan']:.3f} of the scan;  "
+              f"built in {trace:.2f} + {lower:.2f} + {xla:.2f} s")
 
 
 if __name__ == "__main__":

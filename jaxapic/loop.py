@@ -1,21 +1,23 @@
-"""The time loop: ``diffrax.diffeqsolve`` with `StepSolver`, whose step is jaxapic's step, compiled
-once per run, recording diagnostics every ``diagnostics_every`` steps and particle frames every
-``save_every`` steps (and both at the last step).
+"""The time loops: runs' and sweeps' forward loop (`advance_core`, a ``lax.fori_loop`` over the
+records), and the differentiable loop of gradients (`solve`, a ``diffrax.diffeqsolve`` with
+`StepSolver`, whose step is jaxapic's step, for diffrax's checkpointed adjoint). Each is compiled
+once per run.
 
-With ``diagnostics_every = k`` one solver step advances k physical steps (`advance_interval`, a
-while loop of the step), so diffrax's per-step saving records every k steps and its loop overhead
-per physical step drops too. The recorded states are bit for bit those of the k = 1 run (the step
-is compiled alone in the loop's body whatever k); nothing between records is lost:
-``out_of_domain`` sums the clamped particles over the k steps, the pressure-solve statistics keep
-the worst of them, and a NaN or inf at an inner step (in its grid energy, which any particle's
-NaN reaches through P2G, or in the pressure solve) makes the record's ``grid_kinetic_energy`` NaN,
-so the run still stops (`NonFiniteError` names the record and the steps it covers).
+Runs record diagnostics every ``diagnostics_every`` = k steps and particle frames every
+``save_every`` steps (and both at the last step): each record advances k physical steps
+(`advance_interval`, a while loop of the step), then observes. The recorded states are bit for bit
+those of the k = 1 run (the step is compiled alone in the loop's body whatever k); nothing between
+records is lost: ``out_of_domain`` sums the clamped particles over the k steps, the pressure-solve
+statistics keep the worst of them, and a NaN or inf at an inner step (in its grid energy, which
+any particle's NaN reaches through P2G, or in the pressure solve) makes the record's
+``grid_kinetic_energy`` NaN, so the run still stops (`NonFiniteError` names the record and the
+steps it covers).
 
-`solve` is the loop, shared by single runs, vmapped sweeps and gradients (``jaxapic.gradients``,
-over a whole run); `run_segments` drives it frame by frame from the host, which is where progress
-is shown, checkpoints are written (``jaxapic run --out``) and a NaN stops the run early.
-`simulate` collects a whole run in memory, and `simulate_round_trips` is the Delta t = 0 special
-case (no material, no walls), the pure-transfer experiment of Jiang et al. 2015, Sec. 7.
+`run_segments` drives `advance_core` frame by frame from the host, which is where progress is
+shown, checkpoints are written (``jaxapic run --out``) and a NaN stops the run early; sweeps vmap
+it. `simulate` collects a whole run in memory, and `simulate_round_trips` is the Delta t = 0
+special case (no material, no walls), the pure-transfer experiment of Jiang et al. 2015, Sec. 7.
+Gradients (``jaxapic.gradients``) run `solve` over a whole run.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from typing import ClassVar, NamedTuple
 
 import diffrax
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -123,13 +124,11 @@ def is_finite(state: State) -> Bool[Array, ""]:
     return jnp.all(jnp.isfinite(jnp.stack(scalars)))
 
 
-def advance_interval(step_fn: Callable, state: State, count: Int[Array, ""], every: int,
-                     loop: str = "checkpointed") -> State:
-    """`count` (traced, 1 <= count <= the static `every`) steps of ``step_fn(state) -> state``, the
-    returned state summarising them: ``out_of_domain`` summed over the steps, ``pressure`` the
-    `worst_pressure` of the solves, and ``grid_kinetic_energy`` NaN where any step on the way was
-    not `is_finite` (else the last step's). An ``equinox.internal.while_loop`` of `loop` kind:
-    "checkpointed" (reverse mode differentiates it) or "lax" (forward mode does)."""
+def advance_interval(step_fn: Callable, state: State, count: Int[Array, ""]) -> State:
+    """`count` (traced, >= 1) steps of ``step_fn(state) -> state`` in a ``lax.while_loop`` (which
+    ``jax.jvp`` goes through), the returned state summarising them: ``out_of_domain`` summed over
+    the steps, ``pressure`` the `worst_pressure` of the solves, and ``grid_kinetic_energy`` NaN
+    where any step on the way was not `is_finite` (else the last step's)."""
 
     def advance(carry):
         done, state, clamped, pressure, finite = carry
@@ -142,28 +141,24 @@ def advance_interval(step_fn: Callable, state: State, count: Int[Array, ""], eve
         lambda a, z: jnp.asarray(z, a.dtype), state.pressure, PressureStats(0, 0.0, True, 0.0))
     start = (jnp.zeros((), count.dtype), state, jnp.zeros_like(state.out_of_domain), neutral,
              jnp.asarray(True))
-    _, state, clamped, pressure, finite = eqxi.while_loop(lambda carry: carry[0] < count, advance, start,
-                                                          max_steps=every, kind=loop)
+    _, state, clamped, pressure, finite = jax.lax.while_loop(lambda carry: carry[0] < count, advance, start)
     energy = jnp.where(finite, state.grid_kinetic_energy, jnp.nan)
     return dataclasses.replace(state, out_of_domain=clamped, pressure=pressure, grid_kinetic_energy=energy)
 
 
 class StepSolver(diffrax.AbstractSolver):
-    """A diffrax solver whose step is one jaxapic step (``Model.step_function``), or with an int `every`
-    an `advance_interval` of up to `every` steps (a while loop of `loop` kind).
+    """A diffrax solver whose step is one jaxapic step (``Model.step_function``).
 
-    Solver time counts physical steps: ``diffeqsolve(..., t0=0, t1=n, dt0=every)`` with
-    `ConstantStepSize` takes ceil(n / every) solver steps, the last one clipped to t1, each of
-    round(t1 - t0) physical steps (exact: small integers are exact in floating point); the physical
-    Delta t and the `Params` travel in ``args = (params, dt)``, so they are differentiable like any
-    other input. diffrax promotes integer leaves of the state to the time dtype (the particles'
-    float dtype); `step` casts its result back to the dtypes it was given, and `solve` restores the
-    caller's dtypes at the end.
+    Solver time counts physical steps: ``diffeqsolve(..., t0=0, t1=n, dt0=1)`` with
+    `ConstantStepSize` takes n solver steps of one physical step each (diffrax spaces the solver
+    times as n fractions of t1 - t0, not always exact integers, so nothing here reads them); the
+    physical Delta t and the `Params` travel in ``args = (params, dt)``, so they are differentiable
+    like any other input. diffrax promotes integer leaves of the state to the time dtype (the
+    particles' float dtype); `step` casts its result back to the dtypes it was given, and `solve`
+    restores the caller's dtypes at the end.
     """
 
     step_fn: Callable = eqx.field(static=True)
-    every: int | None = eqx.field(static=True, default=None)
-    loop: str = eqx.field(static=True, default="checkpointed")
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
 
@@ -175,14 +170,7 @@ class StepSolver(diffrax.AbstractSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         params, dt = args
-
-        def one(y):
-            return jax.tree.map(lambda new, old: new.astype(old.dtype), self.step_fn(y, params, dt), y)
-
-        if self.every is None:
-            y1 = one(y0)
-        else:
-            y1 = advance_interval(one, y0, jnp.round(t1 - t0).astype(jnp.int32), self.every, self.loop)
+        y1 = jax.tree.map(lambda new, old: new.astype(old.dtype), self.step_fn(y0, params, dt), y0)
         return y1, None, {"y0": y0, "y1": y1}, None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
@@ -195,27 +183,19 @@ _NO_VECTOR_FIELD = diffrax.ODETerm(lambda t, y, args: y)  # diffeqsolve needs a 
 def solve(state: State, params: Params, dt, model: Model, length,
           adjoint: diffrax.AbstractAdjoint | None = None,
           progress_meter: diffrax.AbstractProgressMeter | None = None, save: Callable | None = None,
-          final: Callable | None = None, max_steps: int | None = None,
-          diagnostics_every: int | None = None, devices: int = 1):
-    """`length` steps from `state` through ``diffrax.diffeqsolve``: (state, observations, each
-    (ceil(length / k), ...), the `observe` diagnostics after every k = `diagnostics_every` steps
-    and after the last (`record_steps`), recorded with ``SaveAt(steps=True, fn=...)``).
-
-    With an int `diagnostics_every` each solver step is an `advance_interval` (its record sums
-    ``out_of_domain`` and keeps the worst pressure solve of its steps; any NaN on the way shows):
-    the loop of runs and sweeps, whose records are bit for bit the same for every k. None (the
-    default, what gradients use) is one plain step per solver step, recorded after each; its
-    results agree with k = 1 to round-off, not bit for bit (the step is compiled in another
-    context).
+          final: Callable | None = None, max_steps: int | None = None, devices: int = 1):
+    """`length` steps from `state` through ``diffrax.diffeqsolve``, the loop gradients differentiate:
+    (state, observations, each (length, ...), the `observe` diagnostics after every step, recorded
+    with ``SaveAt(steps=True, fn=...)``). Its results agree with `advance_core`'s (runs' loop) to
+    round-off, not bit for bit (the step is compiled in another context).
 
     `length` is a Python int, or, with a static bound `max_steps` >= it, a traced one: one compiled
-    loop then serves every length up to `max_steps`, and the observations have ceil(max_steps / k)
-    rows, those past the records filled with inf (diffrax's padding).
+    loop then serves every length up to `max_steps`, and the observations have `max_steps` rows,
+    those past the last step filled with inf (diffrax's padding).
 
-    Runs and sweeps call it once per frame interval, gradients (``jaxapic.gradients``) once for a
-    whole run. `adjoint` defaults to diffrax's ``RecursiveCheckpointAdjoint()``;
+    `adjoint` defaults to diffrax's ``RecursiveCheckpointAdjoint()``;
     ``RecursiveCheckpointAdjoint(checkpoints=c)`` bounds the memory of reverse mode to about c
-    solver steps' states, ``diffrax.ForwardMode()`` allows ``jax.jvp``. ``save(state)`` replaces
+    steps' states, ``diffrax.ForwardMode()`` allows ``jax.jvp``. ``save(state)`` replaces
     the diagnostics by any pytree of the state recorded at the same steps (a tip trajectory, say);
     ``final(state)`` replaces the returned final state by any pytree of it (an objective: then no
     copy of the state is saved at t1). With `devices` > 1 the particles are split over the first
@@ -233,15 +213,11 @@ def solve(state: State, params: Params, dt, model: Model, length,
     last = (lambda t, y, args: y) if final is None else (lambda t, y, args: final(native(y)))
     saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=look),
                                   diffrax.SubSaveAt(t1=True, fn=last)])
-    bound = max(length, 1) if max_steps is None else max_steps
-    every = diagnostics_every or 1
-    adjoint = adjoint or diffrax.RecursiveCheckpointAdjoint()
-    loop = "lax" if isinstance(adjoint, diffrax.ForwardMode) else "checkpointed"  # what AD can go through
     solution = diffrax.diffeqsolve(
-        _NO_VECTOR_FIELD, StepSolver(step, diagnostics_every, loop), jnp.zeros((), dtype),
-        jnp.asarray(length, dtype), jnp.asarray(every, dtype), state, (params, dt),
-        saveat=saveat, max_steps=-(-bound // every),
-        adjoint=adjoint,
+        _NO_VECTOR_FIELD, StepSolver(step), jnp.zeros((), dtype), jnp.asarray(length, dtype),
+        jnp.ones((), dtype), state, (params, dt), saveat=saveat,
+        max_steps=max(length, 1) if max_steps is None else max_steps,
+        adjoint=adjoint or diffrax.RecursiveCheckpointAdjoint(),
         progress_meter=progress_meter or diffrax.NoProgressMeter(),
     )
     observations, last = solution.ys
@@ -250,14 +226,45 @@ def solve(state: State, params: Params, dt, model: Model, length,
 
 
 def advance_core(state: State, params: Params, dt, model: Model, length,
-                 max_steps: int | None = None, diagnostics_every: int = 1, devices: int = 1):
-    """`length` steps from `state`: (state, observations at `record_steps`, padded with inf to
-    ceil(max_steps / diagnostics_every) rows for a traced `length` <= `max_steps`); the loop of runs
-    and sweeps. Nothing differentiates it in reverse, so it is `solve` with
-    ``diffrax.ForwardMode()``: plain while loops, which compile 25-30% faster than the checkpointed
-    ones of the default adjoint (mpm88 and the colliding disks), and still allow ``jax.jvp``."""
-    return solve(state, params, dt, model, length, max_steps=max_steps,
-                 diagnostics_every=diagnostics_every, devices=devices, adjoint=diffrax.ForwardMode())
+                 max_steps: int | None = None, diagnostics_every: int = 1, devices: int = 1,
+                 save: Callable | None = None):
+    """`length` steps from `state`, the loop of runs and sweeps: (state, observations at
+    `record_steps`, each (ceil(max_steps / k), ...) for k = `diagnostics_every`, the rows past the
+    last record inf; `max_steps` defaults to `length`, and bounds a traced `length`).
+
+    A ``lax.fori_loop`` over the records, each an `advance_interval` of k steps (fewer for the last)
+    then ``model.observe`` (or ``save(state)``, any pytree of the state), written into its row.
+    Nothing differentiates it in reverse (gradients use `solve`); ``jax.jvp`` goes through. It
+    records what `solve` records at the same steps, to round-off (tests/test_diagnostics_every.py),
+    and builds faster: diffrax traces the step twice and ``observe`` three times (shape inference,
+    the initial save, the loop), this loop once each (and ``observe``'s shapes). The 32 x 32
+    colliding disks' loop (tests/conftest.py's DISKS32, k = 5) traced in 1.35 s, lowered in 0.40 s
+    and compiled in 1.6 s through diffrax, and in 0.55, 0.20 and 0.77 s here, the same records
+    (the test suite's XLA flags, one process each; docs/benchmarks.md).
+    """
+    step = model.sharded_step(jax.devices()[:devices], state) if devices > 1 else model.step_function()
+    every = diagnostics_every
+    rows = -(-(max(length, 1) if max_steps is None else max_steps) // every)
+    length = jnp.asarray(length, jnp.int32)
+
+    def one(y):
+        return jax.tree.map(lambda new, old: new.astype(old.dtype), step(y, params, dt), y)
+
+    def observe(y):
+        return model.observe(y, params, dt) if save is None else save(y)
+
+    def record(row, carry):
+        state, records = carry
+        state = advance_interval(one, state, jnp.minimum(length - row * every, every))
+        records = jax.tree.map(lambda r, a: r.at[row].set(a), records, observe(state))
+        return state, records
+
+    padding = jax.tree.map(lambda a: jnp.full((rows, *a.shape), jnp.inf, a.dtype),
+                           jax.eval_shape(observe, state))
+    # a loop of as many records as `length` needs, its trip count traced: in a scan over all `rows`
+    # XLA compiled the step differently for different `rows`, and k = 1 and k = 3 runs differed in
+    # the last bit (at the test suite's XLA flags, tests/test_diagnostics_every.py)
+    return jax.lax.fori_loop(0, (length + every - 1) // every, record, (state, padding))
 
 
 @partial(jax.jit, static_argnames=("model", "batched", "max_length", "every", "devices"))

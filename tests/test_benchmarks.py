@@ -23,7 +23,8 @@ def test_loop_overhead_runs(capsys):
     runpy.run_path("benchmarks/loop_overhead.py", run_name="bench")["main"](
         ["--config", "configs/box.toml", "--steps", "3", "--repeats", "1", "--set", "grid.shape=[16,16]",
          "--set", "grid.dx=0.0625"])
-    assert "diffrax / scan = " in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert all(f"{name} " in out for name in ("scan", "runs' loop", "diffrax")) and "of the scan" in out
 
 
 @pytest.mark.slow  # make test-all

@@ -2,10 +2,10 @@
 
 The records of a k > 1 run equal those of the k = 1 run bit for bit (float64); ``out_of_domain``
 sums the steps since the previous record, the pressure statistics keep their worst, a NaN that
-appears and vanishes between records still stops the run, naming the record; gradients run
-through a k > 1 loop (forward mode, as runs' loop allows; checkpointed reverse mode in the slow
-suite). The k = 3 run is the program of test_cli.py's runs (the rotating disk on 16 x 16, frames
-every 6 steps) with other traced values.
+appears and vanishes between records still stops the run, naming the record; forward-mode
+derivatives run through a k > 1 loop; runs' loop records what the gradients' loop (diffrax) has
+at the same steps. The k = 3 run is the program of test_cli.py's runs (the rotating disk on
+16 x 16, frames every 6 steps) with other traced values.
 """
 
 from __future__ import annotations
@@ -25,7 +25,15 @@ from jaxapic.app.config import load_config
 from jaxapic.app.plotting import record_axis
 from jaxapic.app.runfiles import read_run, write_run
 from jaxapic.diagnostics import subgrid_velocity
-from jaxapic.loop import NonFiniteError, RunCollector, record_steps, run_segments, simulate, solve
+from jaxapic.loop import (
+    NonFiniteError,
+    RunCollector,
+    advance_core,
+    record_steps,
+    run_segments,
+    simulate,
+    solve,
+)
 from jaxapic.model import Model
 from jaxapic.physics.boundary import Boundary
 from jaxapic.physics.fluid import PressureStats
@@ -178,36 +186,57 @@ def test_a_nan_that_vanishes_between_records_stops_the_run(scripted):
     assert np.isfinite(d["kinetic_energy"]).all() and np.isnan(d["grid_kinetic_energy"][2])
 
 
-def final_energy_gradient(every: int, adjoint) -> float:
-    """d KE / d dt after 3 steps of PIC (diagnostics every `every` steps) of 4 particles with
-    velocity V0 under gravity g: KE = 1/2 sum m |V0 + 3 g dt|^2 (PIC keeps a uniform field)."""
+def four_particles():
+    """(model, state, params): 4 PIC particles (linear kernel) with velocity V0 under gravity g, no walls."""
     scheme = make_scheme("pic", "linear")
     x = np.array([[0.4, 0.4], [0.6, 0.5], [0.5, 0.7], [0.7, 0.6]])
     particles = scheme.prepare(make_particles(x, V0, mass=np.ones(4), volume=np.ones(4)))
     model = Model(scheme, GRID, walls=Boundary("none"))
-    state = model.init(particles)
-    params = Params(gravity=jnp.asarray([0.0, -9.8]))
+    return model, model.init(particles), Params(gravity=jnp.asarray([0.0, -9.8]))
 
-    def energy(dt):
-        return solve(state, params, dt, model, 3,
-                     final=lambda s: 0.5 * jnp.sum(s.particles.mass * jnp.sum(s.particles.v ** 2, -1)),
-                     save=lambda s: s.time, diagnostics_every=every, adjoint=adjoint)[0]
 
-    derivative = jax.grad if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) else jax.jacfwd
-    return float(jax.jit(derivative(energy))(0.01))  # one program: nothing runs op by op
+def kinetic_energy(state):
+    return 0.5 * jnp.sum(state.particles.mass * jnp.sum(state.particles.v ** 2, -1))
 
 
 EXPECTED = float(np.sum((V0 + 3 * 0.01 * np.array([0.0, -9.8])) @ (3 * np.array([0.0, -9.8]))))
 
 
 def test_forward_mode_runs_through_a_k_loop():
-    """Intervals of 2 and 1 steps in forward mode (the while loops of runs' loop, `advance_core`):
-    the exact derivative."""
-    np.testing.assert_allclose(final_energy_gradient(2, diffrax.ForwardMode()), EXPECTED, rtol=1e-12)
+    """d KE / d dt after 3 steps of `four_particles` in runs' loop with records every 2 steps
+    (intervals of 2 and 1 steps), forward mode: the exact derivative of
+    KE = 1/2 sum m |V0 + 3 g dt|^2 (PIC keeps a uniform field)."""
+    model, state, params = four_particles()
+    energy = lambda dt: kinetic_energy(advance_core(state, params, dt, model, 3, diagnostics_every=2)[0])  # noqa: E731
+    np.testing.assert_allclose(float(jax.jit(jax.jacfwd(energy))(0.01)), EXPECTED, rtol=1e-12)
 
 
-@pytest.mark.slow
-def test_checkpointed_reverse_mode_runs_through_a_k_loop():
-    """Intervals of 2 and 1 steps in reverse mode with 2 checkpoints: the exact derivative."""
-    grad = final_energy_gradient(2, diffrax.RecursiveCheckpointAdjoint(checkpoints=2))
-    np.testing.assert_allclose(grad, EXPECTED, rtol=1e-12)
+def test_runs_loop_records_what_the_gradient_loop_records():
+    """Runs' loop (`advance_core`, a traced 7 of at most 10 steps, records every 3) against the loop
+    gradients differentiate (`solve`, diffrax, a record every step): the records are the states after
+    3, 6 and 7 steps (`record_steps`), their kinetic energy 1/2 sum m |V0 + n g dt|^2, every
+    diagnostic and the final state as `solve` has them at those steps, to round-off (two programs),
+    and the row past the last record inf. (Before runs' loop was `advance_core`, it was `solve` with
+    k steps per solver step, and diffrax's ConstantStepSize spaced the steps evenly: 7 steps with
+    k = 3 recorded the states after 3, 5 and 7 steps, labelled 3, 6 and 7.)"""
+    model, state, params = four_particles()
+    params = dataclasses.replace(params, gravity=jnp.asarray([1.5, -9.8]))
+
+    def both(length):
+        ours = advance_core(state, params, 0.01, model, length, max_steps=10, diagnostics_every=3)
+        theirs = solve(state, params, 0.01, model, length, max_steps=10, adjoint=diffrax.ForwardMode())
+        return ours, theirs
+
+    (ours, our_records), (theirs, every_step) = jax.jit(both)(7)
+    assert set(our_records) == set(every_step)
+    recorded = record_steps(0, 7, 3)
+    assert recorded.tolist() == [3, 6, 7]
+    for name, values in our_records.items():
+        assert values.shape[0] == 4, name
+        np.testing.assert_allclose(values[:3], every_step[name][recorded - 1], rtol=1e-13, atol=1e-15,
+                                   err_msg=name)
+        assert np.isinf(values[3]).all(), name
+    after = [0.5 * np.sum((V0 + n * 0.01 * np.array([1.5, -9.8])) ** 2) for n in recorded]  # PIC: uniform
+    np.testing.assert_allclose(our_records["kinetic_energy"][:3], after, rtol=1e-12)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
