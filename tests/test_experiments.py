@@ -4,10 +4,11 @@ spectra. Each asserts what its table says, not only that files appear."""
 
 import runpy
 
+import jax
 import numpy as np
 import pytest
 
-from jaxapic import SCHEMES
+from jaxapic import SCHEMES, sample_ball
 
 
 def experiment(name):
@@ -23,6 +24,10 @@ def test_scheme_comparison_the_make_demo_script(tmp_path):
     assert all(r["steps"] == 20 and np.isfinite(r["final/initial energy"]) for r in rows)
     spinning = {r["scheme"]: r["angular momentum drift"] for r in rows if r["scene"] == "spinning_disk"}
     assert spinning["apic"] < 1e-12 < spinning["pic"]  # APIC keeps L exactly, PIC loses some each step
+    # the sub-grid velocity (ringing) of each run's last record, and its growth over the run
+    assert all(0 <= r["sub-grid velocity"] < 1 and np.isfinite(r["sub-grid growth"]) for r in rows)
+    table = (tmp_path / "scheme_comparison.md").read_text()
+    assert "sub-grid v" in table and "its growth" in table
     for name in ("spinning_disk.png", "scheme_comparison.md", "scheme_comparison.csv",
                  "spinning_disk/summary.csv", "spinning_disk/run_0001.h5"):
         assert (tmp_path / name).exists(), name
@@ -39,6 +44,13 @@ def test_scheme_comparison_runs_every_scheme(tmp_path):
     spinning = {r["scheme"]: r["angular momentum drift"] for r in rows}
     assert spinning["apic"] < 1e-12 < spinning["pic"]
     assert all((tmp_path / r["file"]).exists() for r in rows)
+
+
+def test_subgrid_growth_is_the_last_quarter_over_the_third():
+    growth = runpy.run_path("experiments/scheme_comparison.py", run_name="experiment")["growth"]
+    assert growth(np.array([1.0, 1, 2, 2, 3, 3, 9, 9])) == 3.0  # (9 + 9) / (3 + 3)
+    assert growth(np.array([7.0, 1, 2, 4, 5])) == 1.25  # quarters of one record: 5 / 4
+    assert np.isnan(growth(np.ones(3))) and np.isnan(growth(np.array([5.0, 1, 0, 1])))
 
 
 def test_conservation_table_narrowed(tmp_path):
@@ -78,3 +90,10 @@ def test_transfer_jacobian_keeps_the_modes_each_scheme_represents(tmp_path):
     assert rows["flip"]["kept (|λ| > 0.999)"] == n_d == rows["flip"]["dimension"] // 3
     trace = {name: r["trace / dimension"] for name, r in rows.items()}
     assert trace["pic"] < trace["rpic"] < trace["apic"]
+    assert rows["tpic"]["kept (|λ| > 0.999)"] == 6  # its C is a gradient of the grid field: affine
+    # lossless PolyPIC (full mode set) keeps each grid velocity under the particles: d x the nodes
+    # their quadratic stencils touch, counted here from the positions the script samples
+    x, _ = sample_ball([0.5, 0.5], 0.2, 1 / 8, ppc=2, jitter=0.5, key=jax.random.key(0))
+    base = np.floor(np.asarray(x) * 8 - 0.5).astype(int)
+    nodes = {(a + i, b + j) for a, b in base for i in range(3) for j in range(3)}
+    assert rows["polypic"]["kept (|λ| > 0.999)"] == 2 * len(nodes) == rows["polypic"]["grid dofs touched"]
