@@ -225,12 +225,21 @@ def solve(state: State, params: Params, dt, model: Model, length,
     return (native(last) if final is None else last), observations
 
 
+def _padding_value(dtype):
+    """What fills the rows past the last record: inf, or an integer dtype's minimum (what diffrax's inf
+    becomes), or False."""
+    if jnp.issubdtype(dtype, jnp.inexact):
+        return jnp.inf
+    return False if dtype == jnp.bool_ else jnp.iinfo(dtype).min
+
+
 def advance_core(state: State, params: Params, dt, model: Model, length,
                  max_steps: int | None = None, diagnostics_every: int = 1, devices: int = 1,
                  save: Callable | None = None):
     """`length` steps from `state`, the loop of runs and sweeps: (state, observations at
     `record_steps`, each (ceil(max_steps / k), ...) for k = `diagnostics_every`, the rows past the
-    last record inf; `max_steps` defaults to `length`, and bounds a traced `length`).
+    last record inf (`_padding_value`); `max_steps` defaults to `length`, and bounds a traced
+    `length`).
 
     A ``lax.fori_loop`` over the records, each an `advance_interval` of k steps (fewer for the last)
     then ``model.observe`` (or ``save(state)``, any pytree of the state), written into its row.
@@ -259,7 +268,7 @@ def advance_core(state: State, params: Params, dt, model: Model, length,
         records = jax.tree.map(lambda r, a: r.at[row].set(a), records, observe(state))
         return state, records
 
-    padding = jax.tree.map(lambda a: jnp.full((rows, *a.shape), jnp.inf, a.dtype),
+    padding = jax.tree.map(lambda a: jnp.full((rows, *a.shape), _padding_value(a.dtype), a.dtype),
                            jax.eval_shape(observe, state))
     # a loop of as many records as `length` needs, its trip count traced: in a scan over all `rows`
     # XLA compiled the step differently for different `rows`, and k = 1 and k = 3 runs differed in

@@ -240,3 +240,7 @@ def test_runs_loop_records_what_the_gradient_loop_records():
     np.testing.assert_allclose(our_records["kinetic_energy"][:3], after, rtol=1e-12)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    # the state's own step counter at each record; an integer leaf's padding is its dtype's minimum
+    steps = jax.jit(lambda n: advance_core(state, params, 0.01, model, n, max_steps=10, diagnostics_every=3,
+                                           save=lambda s: s.step)[1])(7)
+    assert np.asarray(steps).tolist() == [3, 6, 7, np.iinfo(np.asarray(steps).dtype).min]
