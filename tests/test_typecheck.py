@@ -1,4 +1,4 @@
-"""The jaxtyping shape checks of the suite are on (tests/typecheck.py, installed by conftest.py before
+"""The jaxtyping shape checks of the suite are on (tests/typecheck.py, installed by suite.py before
 jaxapic is imported), and they fail a wrong-shape call: each of these calls runs without error,
 or with another one, when the hook is off."""
 

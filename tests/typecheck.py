@@ -5,7 +5,7 @@ after it gets `@jaxtyped(typechecker=typechecker)` on each function and dataclas
 checks its arguments and return value against the annotations, shapes included (a dimension name
 such as "n" or "d" must have one size throughout a call). Under `jax.jit` the checks run once, at
 trace time, on the tracers' shapes and dtypes. It must run before anything imports `jaxapic`
-(tests/conftest.py calls it first); modules imported earlier are not checked.
+(tests/suite.py calls it first); modules imported earlier are not checked.
 
 `JAXAPIC_TYPECHECK=0` turns the hook off (to time the suite without it, or to debug).
 """
