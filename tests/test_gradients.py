@@ -18,6 +18,7 @@ from jaxapic import SCHEMES, Grid, make_particles, make_scheme
 from jaxapic.app.build import build
 from jaxapic.app.cli import main
 from jaxapic.app.config import load_config
+from jaxapic.app.grad import _PROGRAMS as grad_programs
 from jaxapic.app.grad import experiment_objective, gradient, initial_values
 from jaxapic.app.options import ConfigError
 from jaxapic.materials import MATERIALS, FixedCorotated, MaterialParams, WeaklyCompressibleFluid
@@ -182,7 +183,9 @@ def test_objectives_are_the_numbers_of_the_output_file(tmp_path):
 @pytest.mark.xdist_group("whole_run")
 def test_grad_cli_prints_json_matching_the_api(whole_run, tmp_path, capsys):
     """`jaxapic grad` with a target file, checkpoints and --check prints the API's value, gradient and
-    central differences (the whole run above; the same programs)."""
+    central differences (the whole run above), with the programs the API compiled (`gradient`'s cache:
+    the CLI's experiment is another object with the same config; its particles and target are
+    arguments of the programs, not constants)."""
     exp, api, _ = whole_run
     target = tmp_path / "target.h5"
     with h5py.File(target, "w") as f:
@@ -192,6 +195,7 @@ def test_grad_cli_prints_json_matching_the_api(whole_run, tmp_path, capsys):
         f["/particles/volume"] = np.asarray(exp.particles.volume)
     sets = [a for s in [*SMALL_DISKS, "scheme.name=apic"] for a in ("--set", s)]
     wrt = [a for key in WHOLE_RUN_WRT for a in ("--wrt", key)]
+    cached = list(grad_programs)
     code = main(["grad", "configs/colliding_disks.toml", *sets, "--objective", "target_positions", "--target",
                  str(target), *wrt, "--checkpoints", str(WHOLE_RUN_CHECKPOINTS), "--check"])
     assert code == 0
@@ -203,6 +207,7 @@ def test_grad_cli_prints_json_matching_the_api(whole_run, tmp_path, capsys):
         np.testing.assert_allclose(printed["grad"][key], api.grad[key], rtol=1e-12, err_msg=key)
         np.testing.assert_allclose(printed["finite_difference"][key], api.finite_difference[key], rtol=1e-12)
     assert max(printed["relative_error"].values()) < 1e-5
+    assert set(grad_programs) == set(cached)  # the API's compiled programs, reused: none compiled
 
 
 @pytest.mark.parametrize("args, message", [

@@ -6,11 +6,14 @@
 `objective_function` turns an `Experiment` into a pure function of the values of its traced keys
 (`traced_keys`: dt, the declared parameters of the stages (``jaxapic.parameters``) and the scene
 velocities), over the library's ``gradients.run_objective``. The command-line flags are checked
-here, with the flag names in the errors.
+here, with the flag names in the errors. `gradient` keeps its compiled programs for the last few
+configs, objectives and keys it was asked for: a second request (with new particles or a new target)
+compiles nothing.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from collections.abc import Callable
 
@@ -23,7 +26,7 @@ import numpy as np
 from ..gradients import OBJECTIVES, central_differences, locate_non_finite, relative_error, run_objective
 from ..loop import NonFiniteError
 from .build import Experiment
-from .config import PARAMETER_LEAVES, PARAMETERS, SECTIONS, holds
+from .config import PARAMETER_LEAVES, PARAMETERS, SECTIONS, holds, to_toml
 from .options import ConfigError
 from .scenes import SCENES, build_scene, traced_value
 
@@ -98,26 +101,41 @@ def initial_values(exp: Experiment, wrt: list[str]) -> dict:
     return values
 
 
+def _objective_of_arguments(exp: Experiment, wrt: list[str], objective, component=None,
+                            adjoint: diffrax.AbstractAdjoint | None = None,
+                            progress_meter: diffrax.AbstractProgressMeter | None = None) -> Callable:
+    """g(values, particles, params, dt, target) -> the objective of `objective_function`, with the
+    experiment's particles, params, dt and the target as arguments rather than constants: one
+    compiled program serves every experiment of the same config (`gradient`'s cache)."""
+    scene_keys = [k for k in wrt if k.startswith("scene.")]
+    config, model, steps = exp.config, exp.model, exp.config.time.steps
+
+    def g(values: dict, particles, params, dt, target):
+        dt = values.get("time.dt", dt)
+        for key in wrt:
+            if key in PARAMETER_LEAVES:
+                params = _set_leaf(params, PARAMETER_LEAVES[key], values[key])
+        if scene_keys:
+            scene = {**config.scene.params, **{k.split(".", 1)[1]: values[k] for k in scene_keys}}
+            particles = model.prepare(build_scene(config.scene.kind, scene, model.grid, config.precision,
+                                                  config.seed))
+        return run_objective(model, steps, objective, component, target, adjoint,
+                             progress_meter)(particles, params, dt)
+
+    return g
+
+
 def objective_function(exp: Experiment, wrt: list[str], objective, component=None, target=None,
                        adjoint: diffrax.AbstractAdjoint | None = None,
                        progress_meter: diffrax.AbstractProgressMeter | None = None) -> Callable:
     """f(values: {key: array}) -> the objective, with each key in `wrt` set to its value and every
     other input as the config has it (see `initial_values`)."""
     _check_wrt(exp, wrt)
-    inner = experiment_objective(exp, objective, component, target, adjoint, progress_meter)
-    scene_keys = [k for k in wrt if k.startswith("scene.")]
-    config = exp.config
+    _check_objective(exp, objective, component, target)
+    g = _objective_of_arguments(exp, wrt, objective, component, adjoint, progress_meter)
 
     def f(values: dict):
-        params, dt, particles = exp.params, values.get("time.dt", exp.dt), exp.particles
-        for key in wrt:
-            if key in PARAMETER_LEAVES:
-                params = _set_leaf(params, PARAMETER_LEAVES[key], values[key])
-        if scene_keys:
-            scene = {**config.scene.params, **{k.split(".", 1)[1]: values[k] for k in scene_keys}}
-            built = build_scene(config.scene.kind, scene, exp.grid, config.precision, config.seed)
-            particles = exp.model.prepare(built)
-        return inner(particles, params, dt)
+        return g(values, exp.particles, exp.params, exp.dt, target)
 
     f.wrt = list(wrt)
     return f
@@ -148,6 +166,35 @@ def _plain(a) -> float | list:
     return float(a) if a.ndim == 0 else a.tolist()
 
 
+# gradient's compiled programs, the most recently used last: a second request for the same config,
+# objective and keys (`jaxapic grad` after the API, an experiment's new target) reuses them
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+_PROGRAMS_KEPT = 8
+
+
+def _gradient_programs(exp: Experiment, wrt: list[str], objective, component, mode: str,
+                       checkpoints: int | None, progress: bool) -> tuple[Callable, Callable]:
+    """(value_and_grad, objective), jitted functions of (values, particles, params, dt, target)
+    (`_objective_of_arguments`), cached on what they are compiled from: the model, the config (the
+    scene a ``scene.*`` key rebuilds, the step count), the objective, the keys and the mode."""
+    key = (exp.model, to_toml(exp.config), objective, component, tuple(wrt), mode, checkpoints, progress)
+    if key not in _PROGRAMS:
+        meter = diffrax.TqdmProgressMeter() if progress else None
+        adjoint = (diffrax.ForwardMode() if mode == "forward"
+                   else diffrax.RecursiveCheckpointAdjoint(checkpoints))
+        g = _objective_of_arguments(exp, wrt, objective, component, adjoint, meter)
+        if mode == "reverse":
+            value_and_grad = jax.jit(jax.value_and_grad(g))
+        else:
+            value_and_grad = jax.jit(lambda v, *a: (g(v, *a), jax.jacfwd(g)(v, *a)))
+        plain = jax.jit(_objective_of_arguments(exp, wrt, objective, component))
+        _PROGRAMS[key] = value_and_grad, plain
+        while len(_PROGRAMS) > _PROGRAMS_KEPT:
+            _PROGRAMS.popitem(last=False)
+    _PROGRAMS.move_to_end(key)
+    return _PROGRAMS[key]
+
+
 def gradient(exp: Experiment, objective: str | Callable, wrt: list[str], component=None, target=None,
              checkpoints: int | None = None, mode: str = "reverse", check: bool = False,
              progress: bool = False) -> GradientResult:
@@ -159,27 +206,24 @@ def gradient(exp: Experiment, objective: str | Callable, wrt: list[str], compone
         raise ConfigError(f'--mode "{mode}": allowed: reverse, forward')
     if checkpoints is not None and checkpoints < 1:
         raise ConfigError(f"--checkpoints {checkpoints}: expected an integer >= 1")
-    meter = diffrax.TqdmProgressMeter() if progress else None
-    adjoint = diffrax.ForwardMode() if mode == "forward" else diffrax.RecursiveCheckpointAdjoint(checkpoints)
     values = initial_values(exp, wrt)
-    f = objective_function(exp, wrt, objective, component, target, adjoint, meter)
-    if mode == "reverse":
-        value_and_grad = jax.jit(jax.value_and_grad(f))
-    else:
-        value_and_grad = jax.jit(lambda v: (f(v), jax.jacfwd(f)(v)))
-    value, grads = value_and_grad(values)
+    _check_objective(exp, objective, component, target)
+    value_and_grad, plain = _gradient_programs(exp, wrt, objective, component, mode, checkpoints, progress)
+    arguments = (exp.particles, exp.params, exp.dt, None if target is None else jnp.asarray(target))
+    value, grads = value_and_grad(values, *arguments)
     name = getattr(objective, "__name__", objective)
     if not np.isfinite(float(value)):
         raise NonFiniteError(f"{name} is not finite ({float(value)}); run the config with jaxapic run "
                              "to see the step where it went")
     for key, g in grads.items():
         if not np.all(np.isfinite(np.asarray(g))):
+            f = objective_function(exp, wrt, objective, component, target)
             where = locate_non_finite(jax.grad(f), values)
             raise NonFiniteError(f"d {name} / d {key} is not finite ({_plain(g)}); the forward value is "
                                  f"finite ({float(value):.6g}); jax_debug_nans: {where}")
     result = GradientResult(name, float(value), {k: _plain(g) for k, g in grads.items()})
     if check:
-        fd = central_differences(jax.jit(objective_function(exp, wrt, objective, component, target)), values)
+        fd = central_differences(lambda v: plain(v, *arguments), values)
         result.finite_difference = {k: _plain(v) for k, v in fd.items()}
         result.relative_error = {k: relative_error(grads[k], fd[k]) for k in fd}
     return result
