@@ -39,6 +39,7 @@ from jaxapic import KERNELS, SCHEMES  # noqa: E402
 from jaxapic.app.build import build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
 from jaxapic.app.options import ConfigError, name_list  # noqa: E402
+from jaxapic.app.plotting import scheme_style  # noqa: E402
 from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 from jaxapic.diagnostics import momentum_scales  # noqa: E402
 
@@ -143,18 +144,17 @@ def main(argv=None):
     write_text(out / "conservation.md", lines)
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    styles = {"pic": "-", "flip": "--", "pic_flip": "-", "rpic": "-.", "apic": ":"}
     for name, diag in curves.items():
         L = diag["angular_momentum"]
         E = diag["kinetic_energy"] + diag["affine_kinetic_energy"]
         for ax, y in zip(axes, (L / L[0], E / E[0]), strict=True):
-            ax.plot(diag["step"], y, styles[name], lw=2, label=name)
+            ax.plot(diag["step"], y, linestyle=scheme_style(name), lw=2, label=name)
     for ax, title in zip(axes, ("angular momentum L/L0", "energy E/E0 (affine part in)"), strict=True):
         ax.set_xlabel("round trips (Δt = 0)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle("2D rotating disk, quadratic kernel: P2G → G2P round trips (flip, rpic, apic stay at 1)")
+    fig.suptitle("2D rotating disk, quadratic kernel: P2G → G2P round trips")
     fig.tight_layout()
     save_figure(fig, out / "conservation.png", dpi=120)
 

@@ -1,6 +1,7 @@
 """Incompressible liquids with every transfer scheme: the dam break against Martin & Moyce (1952)
-and the inviscid Taylor-Green vortex, with pic, flip, pic_flip (0.97), rpic and apic on the MAC
-grid (``physics.model = "incompressible"``).
+and the inviscid Taylor-Green vortex, with every scheme that runs on the MAC grid
+(``physics.model = "incompressible"``: all but mls_mpm; pic_flip and asflip at their configs' 0.97)
+or those of ``--schemes``.
 
 Each scene is one ``jaxapic sweep`` over ``scheme.name`` (the dam break also over
 ``boundary.kind``: no-slip walls as in its config and in the experiment's tank, and free-slip
@@ -15,7 +16,7 @@ ones), written to ``OUT/<scene>/``. On top:
 - ``fluid_comparison.md``, ``<scene>.csv``: the front's relative error at the measured times and the
   Taylor-Green kinetic energy kept.
 
-    python experiments/fluid_comparison.py --out results/fluid_comparison [--quick]
+    python experiments/fluid_comparison.py --out results/fluid_comparison [--quick] [--schemes a,b]
 """
 
 from __future__ import annotations
@@ -40,8 +41,9 @@ from jaxapic.app.runfiles import read_run  # noqa: E402
 from jaxapic.app.sweep import run_sweep  # noqa: E402
 from jaxapic.dynamics import wall_thickness  # noqa: E402
 from jaxapic.physics.boundary import Boundary  # noqa: E402
+from jaxapic.schemes import SCHEMES as TRANSFER_SCHEMES  # noqa: E402
 
-SCHEMES = ("pic", "flip", "pic_flip", "rpic", "apic")
+SCHEMES = tuple(name for name, scheme in TRANSFER_SCHEMES.items() if scheme.staggered)
 SCENES = {"dam_break": "configs/dam_break.toml", "taylor_green_vortex": "configs/taylor_green_vortex.toml"}
 # --quick: half the resolution (a = 12 cells), a fraction of the time
 QUICK = {"dam_break": ["grid.shape=[65,33]", "grid.dx=0.015625", "scene.lo=[0.03125,0.03125]",
@@ -157,13 +159,19 @@ def main(argv=None):
     parser.add_argument("--out", default="results/fluid_comparison", help="output folder")
     parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated schemes")
     args = parser.parse_args(argv)
     out = Path(args.out)
+    schemes = args.schemes.split(",")
+    unknown = [name for name in schemes if name not in SCHEMES]
+    if unknown:
+        parser.error(f"--schemes {args.schemes}: {', '.join(unknown)} not allowed; the schemes of the "
+                     f"MAC grid: {', '.join(SCHEMES)}")
 
     rows, fronts = [], {}
     for scene, path in SCENES.items():
         folder = out / scene
-        overs = ["scheme.name=" + ",".join(SCHEMES)]
+        overs = ["scheme.name=" + ",".join(schemes)]
         if scene == "dam_break":
             overs.append("boundary.kind=" + ",".join(WALLS))
         summary = run_sweep(path, QUICK[scene] if args.quick else [], overs, folder, log=lambda *_: None,

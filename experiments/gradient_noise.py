@@ -1,15 +1,15 @@
 """How noisy is a gradient through each transfer? The spread of d (final kinetic energy) / d E and
 d / d nu across jittered samplings of the same colliding disks.
 
-For pic, flip, pic_flip (0.97), apic and mls_mpm: --seeds particle samplings of the colliding
-disks (jitter 0.5; the particle count does not depend on the seed, so the samplings stack), and
+For every scheme (pic_flip and asflip at 0.97), or those of --schemes: --seeds particle samplings of
+the colliding disks (jitter 0.5; the particle count does not depend on the seed, so the samplings stack), and
 the gradient of the final kinetic energy by Young's modulus and Poisson's ratio for all of them
 as one ``vmap(grad(...))`` batch through the whole run. A transfer whose gradient changes sign or
 size from one sampling to the next gives no usable descent direction. Writes gradient_noise.md
 and .csv (mean, standard deviation and their ratio per scheme and parameter) and
 gradient_noise.png (every sample and the mean, divided by its scheme's RMS gradient).
 
-    python experiments/gradient_noise.py --out results/gradient_noise [--seeds 16]
+    python experiments/gradient_noise.py --out results/gradient_noise [--seeds 16] [--schemes a,b]
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ from jaxapic.app.build import build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
 from jaxapic.app.grad import experiment_objective  # noqa: E402
 from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
+from jaxapic.schemes import SCHEMES as TRANSFER_SCHEMES  # noqa: E402
 
-SCHEMES = ("pic", "flip", "pic_flip", "apic", "mls_mpm")
+SCHEMES = tuple(TRANSFER_SCHEMES)
 SETTINGS = ["grid.shape=[32,32]", "grid.dx=0.03125", "scene.center_a=[0.34,0.5]", "scene.center_b=[0.66,0.5]",
             "scene.radius=0.14", "scene.jitter=0.5"]
 
@@ -64,9 +65,15 @@ def main(argv=None):
     parser.add_argument("--out", default="results/gradient_noise")
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--steps", type=int, default=300, help="steps (past the impact at the default)")
+    parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated schemes")
     args = parser.parse_args(argv)
+    schemes = args.schemes.split(",")
+    unknown = [name for name in schemes if name not in SCHEMES]
+    if unknown:
+        parser.error(f"--schemes {args.schemes}: {', '.join(unknown)} not allowed; "
+                     f"allowed: {', '.join(SCHEMES)}")
     rows, samples = [], {}
-    for name in SCHEMES:
+    for name in schemes:
         start = time.perf_counter()
         grads, values, exp = seed_gradients(name, args.seeds, args.steps)
         seconds = time.perf_counter() - start
@@ -89,12 +96,12 @@ def main(argv=None):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     rng = np.random.default_rng(0)
     for j, (ax, param) in enumerate(zip(axes, ("Young's modulus E", "Poisson's ratio ν"), strict=True)):
-        for k, name in enumerate(SCHEMES):
+        for k, name in enumerate(schemes):
             g = samples[name][:, j]
             ax.scatter(k + rng.uniform(-0.15, 0.15, len(g)), g / np.sqrt(np.mean(g**2)), s=12)
             ax.plot([k - 0.25, k + 0.25], [np.mean(g) / np.sqrt(np.mean(g**2))] * 2, color="k", lw=2)
         ax.axhline(0, color="k", lw=0.8)
-        ax.set_xticks(range(len(SCHEMES)), SCHEMES)
+        ax.set_xticks(range(len(schemes)), schemes)
         ax.set(title=f"d KE(T) / d {param}", ylabel="gradient / RMS over samplings (bar: mean)")
         ax.grid(alpha=0.3)
     fig.suptitle(f"colliding disks, {args.seeds} jittered samplings, {args.steps} steps")
