@@ -6,7 +6,8 @@ the colliding disks (jitter 0.5; the particle count does not depend on the seed,
 the gradient of the final kinetic energy by Young's modulus and Poisson's ratio for all of them
 as one ``vmap(grad(...))`` batch through the whole run. A transfer whose gradient changes sign or
 size from one sampling to the next gives no usable descent direction. Writes gradient_noise.md
-and .csv (mean, standard deviation and their ratio per scheme and parameter) and
+and .csv (mean, standard deviation and their ratio per scheme and parameter over the samplings
+whose run and gradient are finite, and the count of those that are not) and
 gradient_noise.png (every sample and the mean, divided by its scheme's RMS gradient).
 
     python experiments/gradient_noise.py --out results/gradient_noise [--seeds 16] [--schemes a,b]
@@ -78,26 +79,34 @@ def main(argv=None):
         grads, values, exp = seed_gradients(name, args.seeds, args.steps)
         seconds = time.perf_counter() - start
         samples[name] = grads
+        # a sampling whose run or gradient is not finite (it blew up) is counted, not averaged
+        finite = np.isfinite(values) & np.all(np.isfinite(grads), axis=1)
         for j, param in enumerate(("youngs_modulus", "poisson_ratio")):
-            mean, std = float(np.mean(grads[:, j])), float(np.std(grads[:, j], ddof=1))
+            g = grads[finite, j]
+            mean = float(np.mean(g)) if len(g) else float("nan")
+            std = float(np.std(g, ddof=1)) if len(g) > 1 else float("nan")
             rows.append({"scheme": name, "parameter": param, "mean": mean, "std": std,
                          "std / |mean|": std / abs(mean) if mean else float("inf"),
-                         "sign changes": int(np.sum(np.sign(grads[:, j]) != np.sign(mean))),
-                         "mean final KE": float(np.mean(values)), "batch s": seconds})
+                         "sign changes": int(np.sum(np.sign(g) != np.sign(mean))),
+                         "not finite": int(np.sum(~finite)),
+                         "mean final KE": float(np.mean(values[finite])) if finite.any() else float("nan"),
+                         "batch s": seconds})
             print(f"{name:9s} d KE / d {param:15s} mean {mean:+.4e}  std {std:.3e}  "
-                  f"std/|mean| {rows[-1]['std / |mean|']:.3f}  ({seconds:.1f} s for {args.seeds} seeds)",
+                  f"std/|mean| {rows[-1]['std / |mean|']:.3f}  not finite {rows[-1]['not finite']}  "
+                  f"({seconds:.1f} s for {args.seeds} seeds)",
                   flush=True)
     out = Path(args.out)
     write_csv(out / "gradient_noise.csv", rows)
     write_text(out / "gradient_noise.md", markdown_table(
-        ["scheme", "parameter", "mean", "std", "std / \\|mean\\|", "sign changes"],
+        ["scheme", "parameter", "mean", "std", "std / \\|mean\\|", "sign changes", "not finite"],
         [[r["scheme"], r["parameter"], f"{r['mean']:+.3e}", f"{r['std']:.2e}", f"{r['std / |mean|']:.3f}",
-          r["sign changes"]] for r in rows], left=2))
+          r["sign changes"], r["not finite"]] for r in rows], left=2))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     rng = np.random.default_rng(0)
     for j, (ax, param) in enumerate(zip(axes, ("Young's modulus E", "Poisson's ratio ν"), strict=True)):
         for k, name in enumerate(schemes):
             g = samples[name][:, j]
+            g = g[np.isfinite(g)]
             ax.scatter(k + rng.uniform(-0.15, 0.15, len(g)), g / np.sqrt(np.mean(g**2)), s=12)
             ax.plot([k - 0.25, k + 0.25], [np.mean(g) / np.sqrt(np.mean(g**2))] * 2, color="k", lw=2)
         ax.axhline(0, color="k", lw=0.8)
