@@ -35,6 +35,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxapic.app.options import ConfigError, name_list  # noqa: E402
 from jaxapic.app.plotting import scheme_style  # noqa: E402
 from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 from jaxapic.app.runfiles import read_run  # noqa: E402
@@ -162,11 +163,10 @@ def main(argv=None):
     parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated schemes")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    schemes = args.schemes.split(",")
-    unknown = [name for name in schemes if name not in SCHEMES]
-    if unknown:
-        parser.error(f"--schemes {args.schemes}: {', '.join(unknown)} not allowed; the schemes of the "
-                     f"MAC grid: {', '.join(SCHEMES)}")
+    try:
+        schemes = name_list("--schemes", args.schemes, SCHEMES)
+    except ConfigError as e:
+        parser.error(str(e))
 
     rows, fronts = [], {}
     for scene, path in SCENES.items():

@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 from jaxapic.app.build import build  # noqa: E402
 from jaxapic.app.config import load_config  # noqa: E402
 from jaxapic.app.grad import experiment_objective  # noqa: E402
+from jaxapic.app.options import ConfigError, name_list  # noqa: E402
 from jaxapic.app.reports import markdown_table, save_figure, write_csv, write_text  # noqa: E402
 from jaxapic.schemes import SCHEMES as TRANSFER_SCHEMES  # noqa: E402
 
@@ -68,11 +69,10 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=300, help="steps (past the impact at the default)")
     parser.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated schemes")
     args = parser.parse_args(argv)
-    schemes = args.schemes.split(",")
-    unknown = [name for name in schemes if name not in SCHEMES]
-    if unknown:
-        parser.error(f"--schemes {args.schemes}: {', '.join(unknown)} not allowed; "
-                     f"allowed: {', '.join(SCHEMES)}")
+    try:
+        schemes = name_list("--schemes", args.schemes, SCHEMES)
+    except ConfigError as e:
+        parser.error(str(e))
     rows, samples = [], {}
     for name in schemes:
         start = time.perf_counter()
