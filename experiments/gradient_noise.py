@@ -78,11 +78,11 @@ def main(argv=None):
         start = time.perf_counter()
         grads, values, exp = seed_gradients(name, args.seeds, args.steps)
         seconds = time.perf_counter() - start
-        samples[name] = grads
         # a sampling whose run or gradient is not finite (it blew up) is counted, not averaged
         finite = np.isfinite(values) & np.all(np.isfinite(grads), axis=1)
+        samples[name] = grads[finite]  # the figure shows the samplings the table averages
         for j, param in enumerate(("youngs_modulus", "poisson_ratio")):
-            g = grads[finite, j]
+            g = samples[name][:, j]
             mean = float(np.mean(g)) if len(g) else float("nan")
             std = float(np.std(g, ddof=1)) if len(g) > 1 else float("nan")
             rows.append({"scheme": name, "parameter": param, "mean": mean, "std": std,
@@ -106,7 +106,6 @@ def main(argv=None):
     for j, (ax, param) in enumerate(zip(axes, ("Young's modulus E", "Poisson's ratio ν"), strict=True)):
         for k, name in enumerate(schemes):
             g = samples[name][:, j]
-            g = g[np.isfinite(g)]
             ax.scatter(k + rng.uniform(-0.15, 0.15, len(g)), g / np.sqrt(np.mean(g**2)), s=12)
             ax.plot([k - 0.25, k + 0.25], [np.mean(g) / np.sqrt(np.mean(g**2))] * 2, color="k", lw=2)
         ax.axhline(0, color="k", lw=0.8)
