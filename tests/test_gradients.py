@@ -96,11 +96,15 @@ def whole_run_gradient(exp, **options):
 
 @pytest.fixture(scope="module")
 def whole_run():
-    """(experiment, reverse mode with central differences, forward mode) of the apic run above."""
+    """(experiment, reverse mode with central differences) of the apic run above."""
     exp = disks("scheme.name=apic")
-    reverse = whole_run_gradient(exp, checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
-    forward = whole_run_gradient(exp, mode="forward")
-    return exp, reverse, forward
+    return exp, whole_run_gradient(exp, checkpoints=WHOLE_RUN_CHECKPOINTS, check=True)
+
+
+@pytest.fixture(scope="module")
+def whole_run_forward(whole_run):
+    """Forward mode through the run of `whole_run` (once for the three checkpoint counts)."""
+    return whole_run_gradient(whole_run[0], mode="forward")
 
 
 def check_against_central_differences(result):
@@ -109,10 +113,11 @@ def check_against_central_differences(result):
     assert result.grad["physics.youngs_modulus"] != 0 and result.grad["time.dt"] != 0
 
 
-# apic in make test (the schemes' own derivatives are check_grads' above); every scheme in test-all
+# apic in make test (the schemes' own derivatives are check_grads' above); every scheme in test-all, apic
+# last: the grad CLI test below reuses its programs, which gradient's cache of 8 must still hold
 @pytest.mark.xdist_group("whole_run")  # the three tests of the `whole_run` fixture on one worker
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n == "apic" else [pytest.mark.slow])
-                                  for n in SCHEMES])
+                                  for n in sorted(SCHEMES, key=lambda n: n == "apic")])
 def test_whole_run_gradient_matches_central_differences(name, request):
     """60 steps through the impact, float64: by E, the disks' velocity and dt, error < 1e-5
     (measured for apic: 7e-10, 2.9e-9, 2.7e-9)."""
@@ -124,14 +129,17 @@ def test_whole_run_gradient_matches_central_differences(name, request):
     check_against_central_differences(result)
 
 
-@pytest.mark.parametrize("checkpoints", [WHOLE_RUN_CHECKPOINTS, pytest.param(4, marks=pytest.mark.slow),
-                                         pytest.param(60, marks=pytest.mark.slow)])
+# make test-all: forward mode's compile of this run takes 8 s (make test checks forward mode through runs'
+# loop in test_diagnostics_every.py and through the objective in test_registry.py; the checkpointed reverse
+# mode against central differences above)
+@pytest.mark.slow
+@pytest.mark.parametrize("checkpoints", [WHOLE_RUN_CHECKPOINTS, 4, 60])
 @pytest.mark.xdist_group("whole_run")
-def test_checkpointing_and_forward_mode_give_the_same_gradient(whole_run, checkpoints):
+def test_checkpointing_and_forward_mode_give_the_same_gradient(whole_run, whole_run_forward, checkpoints):
     """Reverse mode through the 60 steps with `checkpoints` checkpoints (3 or 4: steps are recomputed;
     60: every step stored) equals forward mode, which stores nothing, to 1e-11 (measured with 3:
     <= 1e-15 of each gradient's largest component)."""
-    exp, reverse, forward = whole_run
+    (exp, reverse), forward = whole_run, whole_run_forward
     if checkpoints != WHOLE_RUN_CHECKPOINTS:
         reverse = whole_run_gradient(exp, checkpoints=checkpoints)
     np.testing.assert_allclose(reverse.value, forward.value, rtol=1e-13)
@@ -186,7 +194,7 @@ def test_grad_cli_prints_json_matching_the_api(whole_run, tmp_path, capsys):
     central differences (the whole run above), with the programs the API compiled (`gradient`'s cache:
     the CLI's experiment is another object with the same config; its particles and target are
     arguments of the programs, not constants)."""
-    exp, api, _ = whole_run
+    exp, api = whole_run
     target = tmp_path / "target.h5"
     with h5py.File(target, "w") as f:
         f["/particles/x"] = shifted_target(exp)
