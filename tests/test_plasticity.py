@@ -910,3 +910,16 @@ def test_every_scheme_runs_every_material(scheme, name, d):
     assert all(np.all(np.isfinite(v)) for v in run.diagnostics.values())
     state = np.asarray(run.state.particles.internal[STATE[name]])
     assert np.sum(state != INITIAL[name]) >= 5, (scheme, name, d)
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+def test_the_3d_step_calls_no_lapack(name):
+    """The 3D elastoplastic step lowers to no LAPACK custom call: its SVD is `jacobi_svd`'s. With
+    particles over several host devices, jnp.linalg.svd's LAPACK call in the same loop as the grid's
+    psum deadlocks in jaxlib 0.10.2 (from about 4000 particles per device on 2 cores: the 3D
+    granular column of configs/ hung at step 0). The library's SVD swapped back for jnp.linalg.svd
+    fails here."""
+    exp = build(load_config(None, [*RUN, f"physics.material={name}", *RUN_3D, "physics.gravity=[0,-9.8,0]"]))
+    state = exp.model.init(exp.particles)
+    text = jax.jit(exp.model.step_function()).lower(state, exp.params, exp.dt).as_text()
+    assert "lapack" not in text.lower(), name

@@ -19,6 +19,7 @@ from .drucker_prager import DruckerPrager as DruckerPrager
 from .drucker_prager import DruckerPragerParams as DruckerPragerParams
 from .fixed_corotated import FixedCorotated as FixedCorotated
 from .fluid_wc import WeaklyCompressibleFluid as WeaklyCompressibleFluid
+from .hencky import signed_svd as signed_svd
 from .neo_hookean import NeoHookean as NeoHookean
 from .polar import closest_rotation_3d as closest_rotation_3d
 from .polar import polar_rotation as polar_rotation

@@ -10,7 +10,8 @@ St. Venant-Kirchhoff energy in the log strain), over the singular values sigma_i
 
 The signed SVD F = U diag(sigma) V^T has det U = det V = +1 and sigma_1 >= ... >= |sigma_d|, the
 last negative when det F < 0 (Irving et al. 2004): 2D in closed form (the polar rotation of F,
-then the symmetric 2x2 eigenproblem), 3D from ``jnp.linalg.svd`` with the signs fixed. Log strains
+then the symmetric 2x2 eigenproblem), 3D by one-sided Jacobi rotations (`jacobi_svd`: no LAPACK call,
+which deadlocks beside a psum over several host devices). Log strains
 floor sigma at `SIGMA_FLOOR`, so an inverted or collapsed F gives a finite (strongly compressed)
 strain; the return mappings always hand back positive singular values.
 
@@ -50,9 +51,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ..rotation import determinant, matmul
+from ..rotation import matmul
 from .base import Material, lame_parameters
 from .fixed_corotated import elastic_wave_speed
+from .jacobi_svd import jacobi_signed_svd_3d
 
 SIGMA_FLOOR = 1e-6  # log strains read max(sigma, SIGMA_FLOOR); B's denominators are at least this
 
@@ -91,8 +93,7 @@ def signed_svd(F: Float[Array, "d d"]) -> tuple[Float[Array, "d d"], Float[Array
     (sigma_d < 0 iff det F < 0).
 
     2D: from `_polar_eigen_2d`, V = rotation by phi by the half-angle formulas, U = R V. 3D:
-    ``jnp.linalg.svd``, the last columns of U and V negated where their determinant is -1 (and
-    sigma_3 with each)."""
+    one-sided Jacobi (`jacobi_svd`), not LAPACK."""
     if F.shape[-1] == 2:
         R, sigma, K = _polar_eigen_2d(F)
         c2, s2 = K[0, 0], K[0, 1]
@@ -102,14 +103,7 @@ def signed_svd(F: Float[Array, "d d"]) -> tuple[Float[Array, "d d"], Float[Array
         sv = jnp.where(c2 >= 0, other, jnp.where(s2 >= 0, big, -big))
         Vt = jnp.stack([jnp.stack([cv, sv]), jnp.stack([-sv, cv])])
         return matmul(R, Vt.T), sigma, Vt
-    U, sigma, Vt = jnp.linalg.svd(F)
-    flip_u = determinant(U) < 0
-    flip_v = determinant(Vt) < 0
-    last = jnp.arange(3) == 2
-    U = jnp.where(last[None, :] & flip_u, -U, U)
-    Vt = jnp.where(last[:, None] & flip_v, -Vt, Vt)
-    sigma = jnp.where(last & (flip_u != flip_v), -sigma, sigma)
-    return U, sigma, Vt
+    return jacobi_signed_svd_3d(F)
 
 
 def _scale_columns(U: Float[Array, "d d"], g: Float[Array, " d"], Vt: Float[Array, "d d"]):
