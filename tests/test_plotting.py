@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import runpy
+import shutil
 
+import h5py
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -43,6 +46,26 @@ def test_render_writes_one_gif_frame_per_saved_frame(runs, tmp_path):
     with Image.open(gif) as im:
         assert im.n_frames == 5  # steps 0, 5, 10, 15, 20
     assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_render_shows_a_3d_run_from_the_front_and_the_top(runs, tmp_path):
+    """A 3D run (here the apic run with its x and v given a z component, the x one) is drawn in two
+    panels side by side, the front (x-y) and the top (x-z): twice as wide as a 2D run's frames."""
+    run_3d = tmp_path / "run_3d.h5"
+    shutil.copy(runs[1], run_3d)
+    with h5py.File(run_3d, "r+") as f:
+        for name in ("x", "v"):
+            planar = f[f"frames/{name}"][()]
+            del f[f"frames/{name}"]
+            f[f"frames/{name}"] = np.concatenate([planar, planar[..., :1]], axis=-1)
+    sizes = {}
+    for label, path in (("2d", runs[1]), ("3d", run_3d)):
+        gif = tmp_path / f"{label}.gif"
+        assert main(["render", str(path), "--out", str(gif)]) == 0
+        with Image.open(gif) as im:
+            assert im.n_frames == 5
+            sizes[label] = im.size
+    assert sizes["3d"][1] == sizes["2d"][1] and sizes["3d"][0] == 2 * sizes["2d"][0], sizes
 
 
 def test_info_prints_config_shapes_and_final_values(runs, capsys):

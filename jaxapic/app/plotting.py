@@ -2,7 +2,8 @@
 
     plot_runs(paths, out)     energy and momentum against time, several runs overlaid
     render_run(path, out)     particles coloured by speed, one frame per saved frame (GIF, or MP4
-                              when an ffmpeg encoder is present); 3D runs are projected on x-y
+                              when an ffmpeg encoder is present); 3D runs in two views,
+                              the front (x-y) and the top (x-z)
     describe_run(path)        the text of ``jaxapic info``
 """
 
@@ -83,7 +84,8 @@ def plot_runs(paths: list[str | Path], out: str | Path) -> Path:
 
 
 def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:
-    """Animate the particle frames, coloured by speed (GIF; MP4 needs an ffmpeg encoder)."""
+    """Animate the particle frames, coloured by speed (GIF; MP4 needs an ffmpeg encoder); a 3D run in
+    two projections side by side, the front (x-y) and the top (x-z)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -102,21 +104,27 @@ def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:
         writer = animation.PillowWriter(fps=fps)
     else:
         raise ConfigError(f"--out {out}: expected a .gif or .mp4 file name")
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    lo, hi = x[..., :2].min(axis=(0, 1)), x[..., :2].max(axis=(0, 1))
+    # 2D: the x-y plane; 3D: two views side by side, the front (x-y) and the top (x-z)
+    views = [(0, 1)] if x.shape[-1] == 2 else [(0, 1), (0, 2)]
+    fig, axes = plt.subplots(1, len(views), figsize=(5.5 * len(views), 5), squeeze=False)
+    lo, hi = x.min(axis=(0, 1)), x.max(axis=(0, 1))
     pad = 0.05 * (hi - lo).max()
-    ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad), aspect="equal")
-    points = ax.scatter(x[0, :, 0], x[0, :, 1], c=speed[0], s=2, cmap="viridis",
-                        vmin=0, vmax=max(float(speed.max()), 1e-12))
-    fig.colorbar(points, ax=ax, label="speed")
-    title = ax.set_title("")
-    note = " (x-y projection)" if x.shape[-1] == 3 else ""
+    scale = dict(c=speed[0], s=2, cmap="viridis", vmin=0, vmax=max(float(speed.max()), 1e-12))
+    points = []
+    for ax, (i, j) in zip(axes[0], views, strict=True):
+        ax.set(xlim=(lo[i] - pad, hi[i] + pad), ylim=(lo[j] - pad, hi[j] + pad), aspect="equal",
+               xlabel="xyz"[i], ylabel="xyz"[j])
+        points.append(ax.scatter(x[0, :, i], x[0, :, j], **scale))
+    fig.colorbar(points[-1], ax=list(axes[0]), label="speed")
+    title = fig.suptitle("")
+    views_note = "  (front x-y, top x-z)" if len(views) > 1 else ""
 
     def draw(f):
-        points.set_offsets(x[f, :, :2])
-        points.set_array(speed[f])
-        title.set_text(f"{_label(run, path)}  t = {t[f]:.4g}{note}")
-        return points, title
+        for dots, (i, j) in zip(points, views, strict=True):
+            dots.set_offsets(x[f][:, [i, j]])
+            dots.set_array(speed[f])
+        title.set_text(f"{_label(run, path)}  t = {t[f]:.4g}{views_note}")
+        return (*points, title)
 
     anim = animation.FuncAnimation(fig, draw, frames=len(t), blit=False)
     with atomic_write(out) as tmp:
