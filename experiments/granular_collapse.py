@@ -2,25 +2,28 @@
 transfer scheme.
 
 A Drucker-Prager sand column (``configs/granular_column.toml``: Klár et al. 2016's sand, friction
-angle ``--friction-angle``, floor and walls with Coulomb friction 0.5) of width L0 and height
-H0 = a L0 rests on the floor against the left wall and is released. After it has come to rest
-(the run lasts ``REST_TIMES`` x sqrt(H0 / g), and the script checks that the deposit stopped) the
-normalised runout (L_inf - L0) / L0 and final height H_inf / L0 are compared with the 2D channel
-experiments of Lube et al. 2005 and Lajeunesse et al. 2005 (`REFERENCES`) over the aspect ratios
-``--aspect-ratios``. L_inf is the front of the deposit: the largest particle x, measured from the
-wall's face; H_inf the highest particle above the floor's face.
+angle ``--friction-angle``, floor and walls with Coulomb friction 0.5, or with ``--floor sticky``
+a sticky floor) of width L0 and height H0 = a L0 rests on the floor against the left wall and is
+released. After it has come to rest (the run lasts ``REST_TIMES`` x sqrt(H0 / g), and the script
+checks that the deposit stopped) the normalised runout (L_inf - L0) / L0 and final height H_inf / L0
+are compared with the 2D channel experiments of Lube et al. 2005 and Lajeunesse et al. 2005
+(`REFERENCES`) over the aspect ratios ``--aspect-ratios``. L_inf is the front of the deposit: the
+largest particle x, measured from the wall's face; H_inf the highest particle above the floor's face.
 
 1. One `jaxapic run` per aspect ratio (the grid grows with the expected runout, so each is its own
    program), ``OUT/a_<a>.h5``.
 2. With ``--schemes``, the column of aspect ratio ``--scheme-aspect-ratio`` run with each scheme
    (one `jaxapic sweep` over ``scheme.name``), ``OUT/schemes/``.
+3. With ``--convergence 2,1,0.5``, that column at the config's dx times each factor, on the
+   config's frictional floor and on a sticky one, ``OUT/convergence/``.
 
 Writes ``granular_collapse.md`` (the tables), ``granular_collapse.csv``, ``granular_collapse.png``
 (runout and final height against a, with the published fits) and ``granular_deposits.png`` (the
 final deposits).
 
     python experiments/granular_collapse.py --out results/granular_collapse [--quick]
-        [--aspect-ratios 0.5,1,2,3,4,6,8] [--schemes pic,apic,...]
+        [--aspect-ratios 0.5,1,2,3,4,6,8] [--floor friction|sticky] [--schemes pic,apic,...]
+        [--convergence 2,1,0.5]
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ WALL_CELLS = 3  # the config's wall thickness: the column's foot is 3 cells from
 REST_TIMES = 5.0  # run length in units of sqrt(H0 / g)
 AT_REST = 0.02  # at the end no particle may move faster than this x sqrt(g H0)
 QUICK = {"aspect_ratios": (0.5, 2.0, 6.0), "dx_factor": 2.0}
+# the floors (``--floor``; the convergence study runs both): the config's (walls that separate, with
+# Coulomb friction 0.5) and a sticky one (v = 0 in the wall layer: the sand's own friction acts at
+# its base)
+FLOORS = {"friction": [], "sticky": ['boundary.kind="sticky"', "boundary.friction=0.0"]}
 
 
 
@@ -137,14 +144,15 @@ def fit_power_law(a: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(np.exp(log_c)), float(n)
 
 
-def collapse_figure(rows: list[dict], path: Path, phi: float) -> None:
+def collapse_figure(rows: list[dict], path: Path, phi: float, floor: str) -> None:
     a = np.array([r["a"] for r in rows])
     grid = np.geomspace(min(a.min(), 0.5) * 0.9, max(a.max(), 8) * 1.1, 200)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, key, label in ((axes[0], "runout", "(L∞ − L₀) / L₀"), (axes[1], "height", "H∞ / L₀")):
         for name, ref in REFERENCES.items():
             ax.plot(grid, ref[key](grid), ref["style"], lw=1.2, label=name)
-        ax.plot(a, [r[key] for r in rows], "o", color="C0", ms=7, label=f"jaxapic, apic, φ = {phi:g}°")
+        ax.plot(a, [r[key] for r in rows], "o", color="C0", ms=7,
+                label=f"jaxapic, apic, φ = {phi:g}°, {floor} floor")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("a = H₀ / L₀")
@@ -186,6 +194,11 @@ def main(argv=None):
                         help="physics.friction_angle in degrees (default: the config's)")
     parser.add_argument("--schemes", default="", help="comma-separated schemes for the runout per scheme")
     parser.add_argument("--scheme-aspect-ratio", type=float, default=2.0)
+    parser.add_argument("--floor", choices=tuple(FLOORS), default="friction",
+                        help="the config's floor with Coulomb friction 0.5, or a sticky one")
+    parser.add_argument("--convergence", default="", metavar="FACTORS",
+                        help="comma-separated factors of the config's dx: the column of "
+                             "--scheme-aspect-ratio at each, on the config's floor and on a sticky one")
     parser.add_argument("--quick", action="store_true",
                         help=f"aspect ratios {QUICK['aspect_ratios']} on a grid "
                              f"{QUICK['dx_factor']:g}x coarser")
@@ -197,6 +210,12 @@ def main(argv=None):
         parser.error(f"--aspect-ratios {args.aspect_ratios!r}: expected comma-separated numbers")
     if not ratios or any(not (0 < a <= 20) for a in ratios):
         parser.error(f"--aspect-ratios {args.aspect_ratios!r}: expected numbers in (0, 20]")
+    try:
+        factors = [float(f) for f in args.convergence.split(",") if f.strip()]
+    except ValueError:
+        parser.error(f"--convergence {args.convergence!r}: expected comma-separated numbers")
+    if any(not (0.1 <= f <= 4) for f in factors):
+        parser.error(f"--convergence {args.convergence!r}: expected factors in [0.1, 4]")
     try:
         schemes = name_list("--schemes", args.schemes, tuple(SCHEMES)) if args.schemes else []
     except ConfigError as e:
@@ -211,7 +230,8 @@ def main(argv=None):
     dx = base.grid.dx * (QUICK["dx_factor"] if args.quick else 1.0)
     width = float(base.scene.params["width"])
     phi = args.friction_angle if args.friction_angle is not None else base.physics.friction_angle
-    common = [f"physics.friction_angle={phi!r}"]
+    physics = [f"physics.friction_angle={phi!r}"]
+    common = physics + FLOORS[args.floor]
     dt = resolved_dt(dx)
 
     rows, runs = [], {}
@@ -226,13 +246,17 @@ def main(argv=None):
         print(f"a = {a:4g}: runout {row['runout']:.3f} L0, height {row['height']:.3f} L0, end speed "
               f"{row['end speed']:.2e} sqrt(g H0), {row['particles']} particles, t = {row['t']:.3f} s",
               flush=True)
-    lines = report(rows, out, phi)
-    collapse_figure(rows, out / "granular_collapse.png", phi)
+    lines = report(rows, out, phi, args.floor)
+    collapse_figure(rows, out / "granular_collapse.png", phi, args.floor)
     deposits_figure(runs, out / "granular_deposits.png")
     if schemes:
         lines += scheme_runout(schemes, args.scheme_aspect_ratio, dx, width, dt, common, out, args.quiet)
+    if factors:
+        lines += convergence_study(factors, args.scheme_aspect_ratio, dx, width, physics, out, args.quiet)
     write_text(out / "granular_collapse.md", lines)
     extra = ", granular_schemes.csv, granular_schemes.png and the runs in schemes/" if schemes else ""
+    if factors:
+        extra += ", granular_convergence.csv, granular_convergence.png and the runs in convergence/"
     print(f"wrote {out}/: granular_collapse.md, granular_collapse.csv, granular_collapse.png, "
           f"granular_deposits.png, a_<a>.h5{extra}")
 
@@ -241,8 +265,9 @@ def resolved_dt(dx: float) -> float:
     """The Δt of the config's rule ("auto": 0.4 dx over the P-wave speed) at spacing `dx`."""
     from jaxapic.app.build import build
 
-    return float(build(load_config(CONFIG, [f"grid.dx={dx!r}", "grid.shape=[16,16]", "scene.width=0.02",
-                                            "scene.height=0.02"])).dt)
+    side = 4 * dx  # a small column on a 16 x 16 grid of that spacing
+    return float(build(load_config(CONFIG, [f"grid.dx={dx!r}", "grid.shape=[16,16]", f"scene.width={side!r}",
+                                            f"scene.height={side!r}"])).dt)
 
 
 def cells(row: dict) -> list:
@@ -250,7 +275,7 @@ def cells(row: dict) -> list:
     return [f"{v:.3g}" if isinstance(v, float) else v for v in row.values()]
 
 
-def report(rows: list[dict], out: Path, phi: float) -> list[str]:
+def report(rows: list[dict], out: Path, phi: float, floor: str) -> list[str]:
     """Writes the CSV; returns the markdown lines of the table and the fits."""
     table = []
     for r in rows:
@@ -261,7 +286,7 @@ def report(rows: list[dict], out: Path, phi: float) -> list[str]:
         table.append(record)
     write_csv(out / "granular_collapse.csv", table)
     headers = list(table[0])
-    lines = [f"Granular collapse, Drucker-Prager sand, friction angle {phi:g} degrees", ""]
+    lines = [f"Granular collapse, Drucker-Prager sand, friction angle {phi:g} degrees, {floor} floor", ""]
     lines += markdown_table(headers, [cells(r) for r in table])
     a = np.array([r["a"] for r in rows])
     large = a >= 3
@@ -308,6 +333,44 @@ def scheme_runout(schemes, a, dx, width, dt, common, out, quiet) -> list[str]:
     ax.legend()
     fig.tight_layout()
     save_figure(fig, out / "granular_schemes.png")
+    return lines
+
+
+def convergence_study(factors, a, dx, width, physics, out, quiet) -> list[str]:
+    """The column of aspect ratio `a` at grid spacings dx x `factors` (dt by the config's rule), on
+    each of `FLOORS`; writes granular_convergence.csv and .png and returns the markdown lines."""
+    folder = out / "convergence"
+    rows = []
+    for floor, overrides in FLOORS.items():
+        for factor in sorted(factors, reverse=True):
+            spacing = dx * factor
+            run_overrides = physics + column_overrides(a, spacing, width, resolved_dt(spacing)) + overrides
+            name = f"{floor}_dx{factor:g}.h5"
+            path = execute_run(CONFIG, run_overrides, out=folder / name, log=lambda *_: None,
+                               progress=not quiet)
+            d = deposit(read_run(path))
+            rows.append({"floor": floor, "cells across L0": width / spacing,
+                         **{k: d[k] for k in ("runout", "height", "end speed", "particles", "note")}})
+            print(f"a = {a:g}, {floor}, L0 = {width / spacing:.3g} cells: runout {d['runout']:.3f} L0, "
+                  f"height {d['height']:.3f} L0", flush=True)
+    write_csv(out / "granular_convergence.csv", rows)
+    lines = ["", f"Runout against resolution, a = {a:g}", ""]
+    lines += markdown_table(list(rows[0]), [cells(r) for r in rows])
+    print("\n".join(lines))
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for i, floor in enumerate(FLOORS):
+        mine = [r for r in rows if r["floor"] == floor]
+        ax.plot([r["cells across L0"] for r in mine], [r["runout"] for r in mine], "o-", color=f"C{i}",
+                label=f"jaxapic, {floor} floor")
+    for name, ref in REFERENCES.items():
+        ax.axhline(float(ref["runout"](np.asarray(a))), linestyle=ref["style"][1:], color="k", label=name)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("cells across L₀")
+    ax.set_ylabel("(L∞ − L₀) / L₀")
+    ax.set_title(f"runout against resolution, a = {a:g}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, out / "granular_convergence.png")
     return lines
 
 

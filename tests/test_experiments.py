@@ -127,12 +127,26 @@ def test_granular_collapse_measures_the_deposit_and_the_published_fits():
     assert np.isclose(c, 2.0) and np.isclose(n, 0.7)
 
 
-@pytest.mark.slow  # make test-all: three columns and a two-scheme sweep, about a minute
+@pytest.mark.slow  # make test-all: four columns and a two-scheme sweep, about a minute
 def test_granular_collapse_quick_writes_its_tables_and_figures(tmp_path):
     experiment("granular_collapse")(["--out", str(tmp_path), "--quick", "--aspect-ratios", "0.5,2",
-                                     "--schemes", "pic,apic", "--quiet"])
+                                     "--schemes", "pic,apic", "--convergence", "1", "--quiet"])
     table = (tmp_path / "granular_collapse.md").read_text()
     assert "Runout per scheme, a = 2" in table and "| apic |" in table and "power law" not in table
+    assert "Runout against resolution, a = 2" in table and "| sticky |" in table
     for name in ("granular_collapse.png", "granular_deposits.png", "granular_schemes.png", "a_0.5.h5",
-                 "granular_collapse.csv", "granular_schemes.csv"):
+                 "granular_collapse.csv", "granular_schemes.csv", "granular_convergence.csv",
+                 "granular_convergence.png", "convergence/sticky_dx1.h5", "convergence/friction_dx1.h5"):
         assert (tmp_path / name).exists(), name
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--convergence", "1,x"], "--convergence '1,x': expected comma-separated numbers"),
+    (["--convergence", "0.01"], "--convergence '0.01': expected factors in [0.1, 4]"),
+    (["--aspect-ratios", "0"], "--aspect-ratios '0': expected numbers in (0, 20]"),
+])
+def test_granular_collapse_refuses_bad_options_before_any_run(tmp_path, capsys, args, message):
+    with pytest.raises(SystemExit) as stop:
+        experiment("granular_collapse")(["--out", str(tmp_path / "out"), *args])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
