@@ -2,27 +2,28 @@
 transfer scheme.
 
 A Drucker-Prager sand column (``configs/granular_column.toml``: Klár et al. 2016's sand, friction
-angle ``--friction-angle``, floor and walls with Coulomb friction 0.5, or with ``--floor sticky``
-a sticky floor) of width L0 and height H0 = a L0 rests on the floor against the left wall and is
-released. After it has come to rest (the run lasts ``REST_TIMES`` x sqrt(H0 / g), and the script
-checks that the deposit stopped) the normalised runout (L_inf - L0) / L0 and final height H_inf / L0
-are compared with the 2D channel experiments of Lube et al. 2005 and Lajeunesse et al. 2005
-(`REFERENCES`) over the aspect ratios ``--aspect-ratios``. L_inf is the front of the deposit: the
-largest particle x, measured from the wall's face; H_inf the highest particle above the floor's face.
+angle ``--friction-angle``, a sticky floor and walls, or with ``--floor friction`` walls that
+separate with Coulomb friction 0.5) of width L0 and height H0 = a L0 rests on the floor against the
+left wall and is released. After it has come to rest (the run lasts ``REST_TIMES`` x sqrt(H0 / g),
+and the script checks that the deposit stopped) the normalised runout (L_inf - L0) / L0 and final
+height H_inf / L0 are compared with the 2D channel experiments of Lube et al. 2005 and Lajeunesse et
+al. 2005 (`REFERENCES`) over the aspect ratios ``--aspect-ratios``. L_inf is the front of the
+deposit: the largest particle x, measured from the wall's face; H_inf the highest particle above the
+floor's face.
 
 1. One `jaxapic run` per aspect ratio (the grid grows with the expected runout, so each is its own
    program), ``OUT/a_<a>.h5``.
 2. With ``--schemes``, the column of aspect ratio ``--scheme-aspect-ratio`` run with each scheme
    (one `jaxapic sweep` over ``scheme.name``), ``OUT/schemes/``.
-3. With ``--convergence 2,1,0.5``, that column at the config's dx times each factor, on the
-   config's frictional floor and on a sticky one, ``OUT/convergence/``.
+3. With ``--convergence 2,1,0.5``, that column at the config's dx times each factor, on both
+   floors, ``OUT/convergence/``.
 
 Writes ``granular_collapse.md`` (the tables), ``granular_collapse.csv``, ``granular_collapse.png``
 (runout and final height against a, with the published fits) and ``granular_deposits.png`` (the
 final deposits).
 
     python experiments/granular_collapse.py --out results/granular_collapse [--quick]
-        [--aspect-ratios 0.5,1,2,3,4,6,8] [--floor friction|sticky] [--schemes pic,apic,...]
+        [--aspect-ratios 0.5,1,2,3,4,6,8] [--floor sticky|friction] [--schemes pic,apic,...]
         [--convergence 2,1,0.5]
 """
 
@@ -56,10 +57,10 @@ WALL_CELLS = 3  # the config's wall thickness: the column's foot is 3 cells from
 REST_TIMES = 5.0  # run length in units of sqrt(H0 / g)
 AT_REST = 0.02  # at the end no particle may move faster than this x sqrt(g H0)
 QUICK = {"aspect_ratios": (0.5, 2.0, 6.0), "dx_factor": 2.0}
-# the floors (``--floor``; the convergence study runs both): the config's (walls that separate, with
-# Coulomb friction 0.5) and a sticky one (v = 0 in the wall layer: the sand's own friction acts at
-# its base)
-FLOORS = {"friction": [], "sticky": ['boundary.kind="sticky"', "boundary.friction=0.0"]}
+# the floors (``--floor``; the convergence study runs both): the config's sticky one (v = 0 in the
+# wall layer: the sand's own friction acts at its base) and walls that separate, with Coulomb
+# friction 0.5 (Stomakhin et al. 2013, Sec. 8)
+FLOORS = {"sticky": [], "friction": ['boundary.kind="separate"', "boundary.friction=0.5"]}
 
 
 
@@ -194,11 +195,11 @@ def main(argv=None):
                         help="physics.friction_angle in degrees (default: the config's)")
     parser.add_argument("--schemes", default="", help="comma-separated schemes for the runout per scheme")
     parser.add_argument("--scheme-aspect-ratio", type=float, default=2.0)
-    parser.add_argument("--floor", choices=tuple(FLOORS), default="friction",
-                        help="the config's floor with Coulomb friction 0.5, or a sticky one")
+    parser.add_argument("--floor", choices=tuple(FLOORS), default="sticky",
+                        help="the config's sticky floor, or walls that separate with Coulomb friction 0.5")
     parser.add_argument("--convergence", default="", metavar="FACTORS",
                         help="comma-separated factors of the config's dx: the column of "
-                             "--scheme-aspect-ratio at each, on the config's floor and on a sticky one")
+                             "--scheme-aspect-ratio at each, on both floors")
     parser.add_argument("--quick", action="store_true",
                         help=f"aspect ratios {QUICK['aspect_ratios']} on a grid "
                              f"{QUICK['dx_factor']:g}x coarser")

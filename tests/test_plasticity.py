@@ -523,7 +523,11 @@ def test_config_writes_the_keys_of_its_own_material_only():
     assert parse_config(tomllib.loads(to_toml(elastic))) == elastic
 
 
-COLUMN = ["grid.shape=[20,16]", "scene.width=0.03", "scene.height=0.03", "devices=1", "time.dt=1e-4"]
+# the frictional floor these tests were measured on (the config's floor is sticky): walls that separate,
+# with Coulomb friction 0.5, so that the wall friction is in the programs they check
+FRICTION_FLOOR = ['boundary.kind="separate"', "boundary.friction=0.5"]
+COLUMN = ["grid.shape=[20,16]", "scene.width=0.03", "scene.height=0.03", "devices=1", "time.dt=1e-4",
+          *FRICTION_FLOOR]
 
 
 def test_a_column_through_the_config_changes_writes_and_restores_its_internal_state(tmp_path):
@@ -755,8 +759,8 @@ def test_a_block_on_an_incline_slides_by_coulomb_above_the_friction_angle_and_st
 
 # a tiny granular column (78 particles, L0 = 3.2 cells, 24 x 16 nodes of 1/64 m) thrown at 0.2 m/s
 # along the floor: 150 steps (0.063 s) of its collapse, float64
-COLLAPSE = ["grid.shape=[24,16]", "grid.dx=0.015625", "time.steps=150", "devices=1",
-            "scene.velocity=[0.2,0.0]"]
+COLLAPSE = ["grid.shape=[24,16]", "grid.dx=0.015625", "time.steps=150", "devices=1", *FRICTION_FLOOR,
+            "scene.velocity=[0.2,0.0]"]  # the velocity last: the energy budget's column drops it
 
 
 @pytest.mark.slow  # make test-all: reverse mode through the return mapping compiles in about 35 s
