@@ -2,14 +2,14 @@
 
 ``jnp.linalg.svd`` on CPU is a LAPACK custom call. With particles over several host devices, a
 step whose loop holds both that call and the grid's ``psum`` deadlocks in jaxlib 0.10.2 (from
-about 4000 particles per device on 2 cores; `tests/test_materials.py` checks that the 3D
-elastoplastic step lowers to no custom call). This version is elementwise over any batch
-(``vmap``) and XLA fuses it like the rest of the step.
+about 4000 particles per device on 2 cores; `tests/test_plasticity.py` checks that the 3D
+elastoplastic step lowers to no LAPACK call, `tests/test_materials.py` this SVD against numpy's).
+This version is elementwise over any batch (``vmap``) and XLA fuses it like the rest of the step.
 
 One-sided Jacobi: the columns a_p of A = F V are made orthogonal by plane rotations of column
 pairs (p, q), each chosen so that a_p . a_q = 0 afterwards: with alpha = |a_p|^2, beta = |a_q|^2,
 gamma = a_p . a_q, zeta = (beta - alpha) / (2 gamma), t = sign(zeta) / (|zeta| + sqrt(1 + zeta^2)),
-c = 1 / sqrt(1 + t^2), s = c t (Golub & Van Loan, *Matrix Computations*, Sec. 8.6.3). V collects
+c = 1 / sqrt(1 + t^2), s = c t (Hestenes 1958, *J. SIAM* 6; Demmel & Veselić 1992). V collects
 the rotations; at convergence sigma_i = |a_i| and U's columns are a_i / sigma_i. For 3x3 the
 cyclic sweeps converge quadratically: `SWEEPS` sweeps leave |a_p . a_q| at round-off of
 |a_p| |a_q| for every F tested (random, repeated and zero singular values).
