@@ -109,12 +109,12 @@ def render_run(path: str | Path, out: str | Path, fps: int = 12) -> Path:
     fig, axes = plt.subplots(1, len(views), figsize=(5.5 * len(views), 5), squeeze=False)
     lo, hi = x.min(axis=(0, 1)), x.max(axis=(0, 1))
     pad = 0.05 * (hi - lo).max()
-    scale = dict(c=speed[0], s=2, cmap="viridis", vmin=0, vmax=max(float(speed.max()), 1e-12))
+    style = dict(c=speed[0], s=2, cmap="viridis", vmin=0, vmax=max(float(speed.max()), 1e-12))
     points = []
     for ax, (i, j) in zip(axes[0], views, strict=True):
         ax.set(xlim=(lo[i] - pad, hi[i] + pad), ylim=(lo[j] - pad, hi[j] + pad), aspect="equal",
                xlabel="xyz"[i], ylabel="xyz"[j])
-        points.append(ax.scatter(x[0, :, i], x[0, :, j], **scale))
+        points.append(ax.scatter(x[0, :, i], x[0, :, j], **style))
     fig.colorbar(points[-1], ax=list(axes[0]), label="speed")
     title = fig.suptitle("")
     views_note = "  (front x-y, top x-z)" if len(views) > 1 else ""
