@@ -145,6 +145,12 @@ def fit_power_law(a: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(np.exp(log_c)), float(n)
 
 
+def reference_runouts(ax, a: float) -> None:
+    """Each reference's runout at aspect ratio `a` as a labelled horizontal line of `ax`."""
+    for name, ref in REFERENCES.items():
+        ax.axhline(float(ref["runout"](np.asarray(a))), linestyle=ref["style"][1:], color="k", label=name)
+
+
 def collapse_figure(rows: list[dict], path: Path, phi: float, floor: str) -> None:
     a = np.array([r["a"] for r in rows])
     grid = np.geomspace(min(a.min(), 0.5) * 0.9, max(a.max(), 8) * 1.1, 200)
@@ -205,16 +211,16 @@ def main(argv=None):
                              f"{QUICK['dx_factor']:g}x coarser")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    try:
-        ratios = [float(s) for s in args.aspect_ratios.split(",") if s.strip()]
-    except ValueError:
-        parser.error(f"--aspect-ratios {args.aspect_ratios!r}: expected comma-separated numbers")
+    def numbers(flag: str, text: str) -> list[float]:
+        try:
+            return [float(s) for s in text.split(",") if s.strip()]
+        except ValueError:
+            parser.error(f"{flag} {text!r}: expected comma-separated numbers")
+
+    ratios = numbers("--aspect-ratios", args.aspect_ratios)
     if not ratios or any(not (0 < a <= 20) for a in ratios):
         parser.error(f"--aspect-ratios {args.aspect_ratios!r}: expected numbers in (0, 20]")
-    try:
-        factors = [float(f) for f in args.convergence.split(",") if f.strip()]
-    except ValueError:
-        parser.error(f"--convergence {args.convergence!r}: expected comma-separated numbers")
+    factors = numbers("--convergence", args.convergence)
     if any(not (0.1 <= f <= 4) for f in factors):
         parser.error(f"--convergence {args.convergence!r}: expected factors in [0.1, 4]")
     try:
@@ -327,8 +333,7 @@ def scheme_runout(schemes, a, dx, width, dt, common, out, quiet) -> list[str]:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.bar(range(len(rows)), [r["runout"] for r in rows], color="C0")
     ax.set_xticks(range(len(rows)), [r["scheme"] for r in rows], rotation=30)
-    for name, ref in REFERENCES.items():
-        ax.axhline(float(ref["runout"](np.asarray(a))), linestyle=ref["style"][1:], color="k", label=name)
+    reference_runouts(ax, a)
     ax.set_ylabel("(L∞ − L₀) / L₀")
     ax.set_title(f"runout per scheme, a = {a:g}")
     ax.legend()
@@ -363,8 +368,7 @@ def convergence_study(factors, a, dx, width, physics, out, quiet) -> list[str]:
         mine = [r for r in rows if r["floor"] == floor]
         ax.plot([r["cells across L0"] for r in mine], [r["runout"] for r in mine], "o-", color=f"C{i}",
                 label=f"jaxapic, {floor} floor")
-    for name, ref in REFERENCES.items():
-        ax.axhline(float(ref["runout"](np.asarray(a))), linestyle=ref["style"][1:], color="k", label=name)
+    reference_runouts(ax, a)
     ax.set_xscale("log", base=2)
     ax.set_xlabel("cells across L₀")
     ax.set_ylabel("(L∞ − L₀) / L₀")
