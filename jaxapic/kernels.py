@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .grid import Grid
+from .rotation import components
 
 
 def node_offsets(support: int, ndim: int) -> np.ndarray:
@@ -158,8 +159,8 @@ def sum_over_nodes(values: Float[Array, "... s n"], support: int) -> Float[Array
     into one loop, where a reduction over a short major axis is many times slower."""
     s, n = values.shape[-2:]
     blocks = values.reshape(*values.shape[:-2], s // support, support, n)
-    total = functools.reduce(operator.add, [blocks[..., j, :, :] for j in range(s // support)])
-    return functools.reduce(operator.add, [total[..., r, :] for r in range(support)])
+    total = functools.reduce(operator.add, components(blocks, -3))
+    return functools.reduce(operator.add, components(total, -2))
 
 
 def cell_coordinates(x: Float[Array, "... d"], grid: Grid, kernel: Kernel):
@@ -190,12 +191,13 @@ def stencil_rows(x: Float[Array, "d n"], grid: Grid, kernel: Kernel) -> Stencil:
     (k, ..., k, n) block reshaped to (s, n) computes the same values and measured 2-3x slower for
     the whole step; one scalar row per node compiles 2.5x slower for 3D cubic, 64 nodes.)"""
     d, k = grid.ndim, kernel.support
-    X = [(x[a] - grid.origin[a]) / grid.dx for a in range(d)]  # grid units, (n,) per axis
+    X = [(xa - grid.origin[a]) / grid.dx for a, xa in enumerate(components(x))]  # grid units, (n,) per axis
     base = [jnp.floor(Xa - kernel.shift) for Xa in X]
     f = [Xa - b for Xa, b in zip(X, base, strict=True)]
     first = [b.astype(jnp.int32) for b in base]
     w = [kernel.weights_1d(f[a], axis=0) for a in range(d)]  # (k, n) per axis
     dw = [kernel.dweights_1d(f[a], axis=0) / grid.dx for a in range(d)]
+    w_rows, dw_rows = [components(wa) for wa in w], [components(da) for da in dw]  # k (n,) rows each
     steps = np.arange(k, dtype=np.int32)[:, None]
     node = [first[a] + steps for a in range(d)]  # (k, n) per axis
     inside = [(node[a] >= 0) & (node[a] < grid.shape[a]) for a in range(d)]
@@ -203,11 +205,11 @@ def stencil_rows(x: Float[Array, "d n"], grid: Grid, kernel: Kernel) -> Stencil:
     last = d - 1
     weight, grad, dpos, flat = [], [[] for _ in range(d)], [[] for _ in range(d)], []
     for lead in itertools.product(range(k), repeat=d - 1):  # the nodes of the leading axes
-        w_lead = [w[a][i] for a, i in enumerate(lead)]  # (n,) each
+        w_lead = [w_rows[a][i] for a, i in enumerate(lead)]  # (n,) each
         weight.append(functools.reduce(operator.mul, w_lead, w[last]))
         for b in range(last):
             others = [w_lead[a] for a in range(last) if a != b]
-            grad[b].append(functools.reduce(operator.mul, others, dw[b][lead[b]]) * w[last])
+            grad[b].append(functools.reduce(operator.mul, others, dw_rows[b][lead[b]]) * w[last])
             dpos[b].append(jnp.broadcast_to((lead[b] - f[b]) * grid.dx, (k, *f[b].shape)))
         grad[last].append(functools.reduce(operator.mul, w_lead, dw[last]))
         dpos[last].append((steps - f[last]) * grid.dx)

@@ -30,7 +30,7 @@ from ..grid import GridRows
 from ..kernels import inertia_diagonal, inside_bounds, stencil_rows
 from ..particles import Particles, from_rows, to_rows
 from ..physics.forces import grid_force, mls_stress_momentum
-from ..rotation import determinant, matmul, trace
+from ..rotation import components, determinant, matmul, trace
 from ..schemes.base import GridSample, gather_from_nodes, gradient_of_interpolant, safe_divide
 from ..state import Params, State
 from .base import Dynamics
@@ -91,15 +91,15 @@ class Collocated(Dynamics):
                                          particle_axis=particle_axis)
             with jax.named_scope("grid_update"):
                 gravity = jnp.asarray(params.gravity, p.x.dtype)
-                acceleration = [jnp.broadcast_to(g, grid.shape) for g in gravity]
+                acceleration = [jnp.broadcast_to(g, grid.shape) for g in components(gravity)]
                 if tau is not None and not mls:
                     force = grid_force(st, tau, p.volume, grid)
                     if particle_axis is not None:
                         force = jax.lax.psum(force, particle_axis)
                     acceleration = [a + safe_divide(f, before.mass)
-                                    for a, f in zip(acceleration, force, strict=True)]
-                velocity = jnp.stack([jnp.where(before.mass > 0, u + dt * a, 0.0)
-                                      for u, a in zip(before.velocity, acceleration, strict=True)])
+                                    for a, f in zip(acceleration, components(force), strict=True)]
+                velocity = jnp.stack([jnp.where(before.mass > 0, u + dt * a, 0.0) for u, a in
+                                      zip(components(before.velocity), acceleration, strict=True)])
                 after = GridRows(before.mass, boundary.apply(velocity, grid))
             with jax.named_scope("g2p"):
                 sample = GridSample.collocated(st, before, after, grid, particle_axis)
@@ -115,14 +115,14 @@ class Collocated(Dynamics):
                 J = p.J * (1 + dt * trace(grad_v)) if tracks_J else determinant(F)
             moved = moved.replace(F=F, J=J, internal=internal)
             with jax.named_scope("advect"):
-                x = scheme.update_positions(p, moved, sample, params.scheme, dt)
-                clamped = jnp.stack([jnp.clip(xa, float(lo[a]), float(hi[a])) for a, xa in enumerate(x)])
+                x = components(scheme.update_positions(p, moved, sample, params.scheme, dt))
+                clamped = [jnp.clip(xa, float(lo[a]), float(hi[a])) for a, xa in enumerate(x)]
                 moved_back = functools.reduce(jnp.logical_or,
                                               [c != xa for c, xa in zip(clamped, x, strict=True)])
                 out = jnp.sum(moved_back).astype(jnp.int32)
                 if particle_axis is not None:
                     out = jax.lax.psum(out, particle_axis)
-            particles = from_rows(moved.replace(x=clamped))
+            particles = from_rows(moved.replace(x=jnp.stack(clamped)))
             return State(particles, state.step + 1, state.time + dt, out, after.kinetic_energy())
 
         return step

@@ -38,6 +38,7 @@ from ..grid import Grid, GridRows, GridState
 from ..kernels import QUADRATIC, Kernel, Stencil, stencil_rows, sum_over_nodes
 from ..parameters import parameter
 from ..particles import Particles, from_rows, to_rows
+from ..rotation import components, entries
 
 
 class SchemeParams(eqx.Module):
@@ -64,7 +65,7 @@ def scatter_to_nodes(st: Stencil, values: Float[Array, "s n"], grid: Grid) -> Fl
 def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "k s n"], grid: Grid):
     """Sum per-(particle, node) vectors, component-major (k, s, n), into the grid, component-major
     (k, *shape): one flat scatter of s*n values per component."""
-    return jnp.stack([scatter_to_nodes(st, component, grid) for component in values])
+    return jnp.stack([scatter_to_nodes(st, component, grid) for component in components(values)])
 
 
 def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Array, "k s n"]:
@@ -76,7 +77,7 @@ def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Ar
     def padded(u):
         return jnp.concatenate([u.reshape(-1), jnp.zeros(1, u.dtype)])
 
-    return jnp.stack([padded(u).at[st.flat].get(mode="promise_in_bounds") for u in field])
+    return jnp.stack([padded(u).at[st.flat].get(mode="promise_in_bounds") for u in components(field)])
 
 
 def interpolate(st: Stencil, v_nodes: Float[Array, "k s n"]) -> Float[Array, "k n"]:
@@ -98,7 +99,8 @@ def gradient_of_interpolant(st: Stencil, v_nodes: Float[Array, "k s n"]) -> Floa
 def apply_matrix(A: Float[Array, "k d n"], vectors: Float[Array, "d s n"]) -> Float[Array, "k s n"]:
     """(A_p u_ip)_a = sum_b A_pab u_ipb for per-particle matrices A and per-(particle, node) vectors
     u (d_ip or grad w_ip), as elementwise sums over b (no batched small-matrix products)."""
-    return jnp.stack([sum(A[a, b] * vectors[b] for b in range(A.shape[1])) for a in range(A.shape[0])])
+    A, vectors = entries(A), components(vectors)
+    return jnp.stack([sum(A[a][b] * vectors[b] for b in range(len(vectors))) for a in range(len(A))])
 
 
 class GridSample:
