@@ -37,6 +37,49 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
+
+def primitives(jaxpr, found=None) -> dict[str, int]:
+    """How often each primitive occurs in a jaxpr, the jaxprs of its loops and calls included."""
+    found = {} if found is None else found
+    for eqn in jaxpr.eqns:
+        found[eqn.primitive.name] = found.get(eqn.primitive.name, 0) + 1
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", value)
+            if hasattr(inner, "eqns"):
+                primitives(inner, found)
+    return found
+
+
+# PolyPIC's modes take static multi-row slices of its stencil tables (13 pads in 2D): left out
+NO_PAD = [pytest.param(name, 2, WeaklyCompressibleFluid(), id=f"{name}-2d")
+          for name in SCHEMES if name != "polypic"]
+NO_PAD += [pytest.param("apic", 2, FixedCorotated(), id="apic-2d-fixed_corotated"),
+           pytest.param("apic", 3, FixedCorotated(), id="apic-3d-fixed_corotated"),
+           pytest.param("mls_mpm", 3, WeaklyCompressibleFluid(), id="mls_mpm-3d")]
+
+
+@pytest.mark.parametrize("name, d, material", NO_PAD)
+def test_reverse_mode_of_a_step_pads_nothing(name, d, material):
+    """The step takes its component rows apart with ``lax.unstack`` (``rotation.components``), so its
+    reverse mode stacks their cotangents: it has no ``pad``. Each a[i] or iteration over a, in the
+    transfers, the stencil, the walls (with friction) or a material, transposes to a pad of the whole
+    array; XLA adds those up one at a time, and the mpm88 gradient took 1.7x as long with them
+    (docs/performance.md)."""
+    grid, scheme = TINY[d], make_scheme(name, "quadratic")
+    p = scheme.prepare(tiny_particles(d))
+    params = Params(gravity=jnp.zeros(d).at[1].set(-9.8),
+                    material=MaterialParams(jnp.asarray(50.0), jnp.asarray(0.3)))
+    model = Model(scheme, grid, material, walls=Boundary("separate", 2, friction=0.5))
+    step, state = model.step_function(), model.init(p)
+
+    def loss(x):
+        moved = step(eqx.tree_at(lambda s: s.particles.x, state, x), params, 1e-3).particles
+        return jnp.sum(moved.x ** 2) + jnp.sum(moved.v ** 2) + jnp.sum(moved.F ** 2)
+
+    found = primitives(jax.make_jaxpr(jax.grad(loss))(p.x).jaxpr)
+    assert found.get("pad", 0) == 0, found.get("pad")
+    assert found.get("scatter-add", 0) > 0  # the reverse pass is there: the gathers' transposes
+
 # make test: the two force forms in 2D (the affine P2G with the classical force, the MLS force); every
 # scheme in 2D and 3D (FLIP's increment, PolyPIC's modes, ...) in make test-all
 CHECK_GRADS_DEFAULT = {("apic", 2), ("mls_mpm", 2)}

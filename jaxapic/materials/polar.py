@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..rotation import axial, skew
+from ..rotation import axial, entries, skew
 
 ROTATION_SQUARINGS = 14  # power 2^14 of the shifted Horn matrix; see closest_rotation_3d
 
@@ -86,7 +86,8 @@ def polar_rotation(F: Float[Array, "d d"]) -> Float[Array, "d d"]:
 
     2D: closed form, R = rotation by the angle of (F00 + F11, F10 - F01). 3D: `closest_rotation_3d`."""
     if F.shape[-1] == 2:
-        c, s = F[0, 0] + F[1, 1], F[1, 0] - F[0, 1]
+        (f00, f01), (f10, f11) = entries(F)
+        c, s = f00 + f11, f10 - f01
         degenerate = c * c + s * s == 0  # F = [[a, b], [b, -a]]: any rotation is closest; take I
         norm = jnp.sqrt(jnp.where(degenerate, 1.0, c * c + s * s))
         c, s = jnp.where(degenerate, 1.0, c / norm), jnp.where(degenerate, 0.0, s / norm)

@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..grid import Grid
+from ..rotation import components
 
 WallKind = Literal["none", "sticky", "slip", "separate"]
 BOUNDARY_KINDS = get_args(WallKind)
@@ -77,8 +78,8 @@ class Boundary:
         if self.kind == "sticky":
             wall = np.logical_or.reduce([lo | hi for lo, hi in zip(low, high, strict=True)])
             return jnp.where(wall, 0.0, velocity)
-        if self.friction > 0:
-            velocity = self._friction(velocity, low, high)
+        # the components through rotation.components, whose transpose in reverse mode is one stack
+        velocity = self._friction(velocity, low, high) if self.friction > 0 else components(velocity)
         if self.kind == "slip":
             return jnp.stack([jnp.where(lo | hi, 0.0, u)
                               for u, lo, hi in zip(velocity, low, high, strict=True)])
@@ -88,7 +89,7 @@ class Boundary:
     def _friction(self, velocity, low, high):
         """The velocity components after Coulomb friction, wall by wall (axis a's walls act where
         the velocity's component a points into them; the normal component is left for `apply`)."""
-        velocity = list(velocity)
+        velocity = list(components(velocity))
         for a, (lo, hi) in enumerate(zip(low, high, strict=True)):
             pressing = into_wall(velocity[a], lo, hi)
             tangential = [b for b in range(len(velocity)) if b != a]

@@ -87,6 +87,7 @@ from jaxtyping import Array, Float
 from ..kernels import Kernel, Stencil
 from ..parameters import static_option
 from ..particles import Particles
+from ..rotation import components
 from .apic import affine_fit
 from .base import GridSample, TransferScheme
 
@@ -118,10 +119,13 @@ def axis_polynomials(st: Stencil, kernel: Kernel) -> tuple[Float[Array, "j d k n
     shape = (k,) * d + (n,)
     t = jnp.stack([st.dpos[a].reshape(shape)[tuple(slice(None) if b == a else 0 for b in range(d))]
                    for a in range(d)])  # (d, k, n): t_m = (m - f) dx
-    w = kernel.weights_1d(-t[:, 0] / (t[:, 1] - t[:, 0]), axis=1)  # (d, k, n)
+    t0, t1 = components(t, 1)[:2]
+    w = kernel.weights_1d(-t0 / (t1 - t0), axis=1)  # (d, k, n)
+    w_rows = components(w, 1)
 
-    def inner(f, g):
-        return _sum_rows([w[:, m] * f[:, m] * g[:, m] for m in range(k)])[:, None]  # (d, 1, n)
+    def inner(f, g):  # (d, 1, n); the rows through rotation.components (one stack in reverse mode)
+        return _sum_rows([wm * fm * gm for wm, fm, gm in zip(w_rows, components(f, 1), components(g, 1),
+                                                             strict=True)])[:, None]
 
     # phi_0 = 1 and phi_1 = t: the B-splines reproduce affine functions (mu_0 = 1, mu_1 = 0)
     norms, phi = [1.0], [jnp.ones_like(t), t]
@@ -131,7 +135,7 @@ def axis_polynomials(st: Stencil, kernel: Kernel) -> tuple[Float[Array, "j d k n
         phi.append((t - alpha) * phi[j] - beta * phi[j - 1])
     psi = [w * phi[j] / norms[j] for j in range(q)]
     difference = [(-1) ** (q - m) * math.comb(q, m) for m in range(k)]  # Delta^q
-    scale = _sum_rows([difference[m] * phi[q][:, m] for m in range(k)])  # q! dx^q, (d, n)
+    scale = _sum_rows([dm * pm for dm, pm in zip(difference, components(phi[q], 1), strict=True)])  # q! dx^q
     psi.append(jnp.stack([difference[m] / scale for m in range(k)], axis=1))
     return jnp.stack(phi), jnp.stack(psi)
 
