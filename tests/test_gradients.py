@@ -37,7 +37,6 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
 
 
-
 def primitives(jaxpr, found=None) -> dict[str, int]:
     """How often each primitive occurs in a jaxpr, the jaxprs of its loops and calls included."""
     found = {} if found is None else found
@@ -79,6 +78,7 @@ def test_reverse_mode_of_a_step_pads_nothing(name, d, material):
     found = primitives(jax.make_jaxpr(jax.grad(loss))(p.x).jaxpr)
     assert found.get("pad", 0) == 0, found.get("pad")
     assert found.get("scatter-add", 0) > 0  # the reverse pass is there: the gathers' transposes
+
 
 # make test: the two force forms in 2D (the affine P2G with the classical force, the MLS force); every
 # scheme in 2D and 3D (FLIP's increment, PolyPIC's modes, ...) in make test-all
