@@ -204,28 +204,15 @@ def stencil_rows(x: Float[Array, "d n"], grid: Grid, kernel: Kernel) -> Stencil:
     strides = np.cumprod((1,) + grid.shape[:0:-1])[::-1]
     last = d - 1
     weight, grad, dpos, flat = [], [[] for _ in range(d)], [[] for _ in range(d)], []
-    # every (k, n) block as a stack of k rows, not as an (n,) row broadcast against a (k, n) block.
-    # The values are the same. In reverse mode the transpose of a broadcast is a sum over its short
-    # major axis, slow on XLA:CPU, where it fuses with the P2G gather's transpose into one long
-    # loop; the transpose of a stack is an unstack, whose rows' cotangents add as rows
-    # (docs/performance.md: the mpm88 gradient took 0.78x the time)
-    def along_last(row, rows):  # (k, n): row * rows[r] for each of the last axis's k rows
-        return jnp.stack([row * r for r in rows])
-
-    def spread(row):  # (k, n): k copies of row
-        return jnp.stack([row] * k)
-
-    last_dpos = jnp.stack([(r - f[last]) * grid.dx for r in range(k)])
     for lead in itertools.product(range(k), repeat=d - 1):  # the nodes of the leading axes
         w_lead = [w_rows[a][i] for a, i in enumerate(lead)]  # (n,) each
-        weight.append(along_last(functools.reduce(operator.mul, w_lead), w_rows[last]))
+        weight.append(functools.reduce(operator.mul, w_lead, w[last]))
         for b in range(last):
             others = [w_lead[a] for a in range(last) if a != b]
-            lead_grad = functools.reduce(operator.mul, others, dw_rows[b][lead[b]])
-            grad[b].append(along_last(lead_grad, w_rows[last]))
-            dpos[b].append(spread((lead[b] - f[b]) * grid.dx))
-        grad[last].append(along_last(functools.reduce(operator.mul, w_lead), dw_rows[last]))
-        dpos[last].append(last_dpos)
+            grad[b].append(functools.reduce(operator.mul, others, dw_rows[b][lead[b]]) * w[last])
+            dpos[b].append(jnp.broadcast_to((lead[b] - f[b]) * grid.dx, (k, *f[b].shape)))
+        grad[last].append(functools.reduce(operator.mul, w_lead, dw[last]))
+        dpos[last].append((steps - f[last]) * grid.dx)
         index = sum((node[a][i] * int(strides[a]) for a, i in enumerate(lead)),
                     node[last] * int(strides[last]))
         node_inside = functools.reduce(operator.and_, [inside[a][i] for a, i in enumerate(lead)],
