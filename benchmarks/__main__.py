@@ -135,10 +135,10 @@ def gradient_table(plan, repeats: int) -> list[str]:
     for item in mpm88(particles, cells):
         args += ["--set", item]
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](args)
-    forward = rows[0][1][1]
-    return markdown_table(["run", "compile s", "run s, median (min, max)", "vs forward", "memory MB"],
-                          [[label, f"{c:.2f}", f"{med:.3f} ({lo:.3f}, {hi:.3f})", f"{med / forward:.2f}",
-                            f"{peak / 1e6:.1f}"] for label, (c, med, lo, hi, peak) in rows], left=1)
+    return markdown_table(["run", "compile s", "run s, median (min, max)",
+                           "vs forward (median of the rounds)", "memory MB"],
+                          [[label, f"{c:.2f}", f"{med:.3f} ({lo:.3f}, {hi:.3f})", f"{ratio:.2f}",
+                            f"{peak / 1e6:.1f}"] for label, (c, med, lo, hi, peak, ratio) in rows], left=1)
 
 
 def peers_tables(plan, repeats: int) -> list[str]:

@@ -6,8 +6,10 @@ The gradient of ``final_kinetic_energy`` by the traced parameters (`jaxapic.grad
 ``diffrax.RecursiveCheckpointAdjoint(checkpoints=k)`` for k = steps (every state stored: no
 recomputation) and each --checkpoints value. Memory is XLA's plan for the compiled function
 (``compiled.memory_analysis()``: temporaries + outputs + arguments), the peak the run allocates
-beyond the Python process. Each function is compiled once (timed apart), then run --repeats times;
-medians with min and max.
+beyond the Python process. Each function is compiled once (timed apart) and warmed up; then
+--repeats rounds run each once, and a gradient's "vs forward" is the median over the rounds of its
+time over the forward run's in the same round (this machine's speed moves by up to 1.5x between
+minutes). Times are medians with min and max.
 
     python benchmarks/gradient_cost.py [--config configs/mpm88.toml] [--steps 2000] [--checkpoints 64 16]
 """
@@ -30,18 +32,30 @@ from jaxapic.app.config import load_config  # noqa: E402
 from jaxapic.app.grad import experiment_objective  # noqa: E402
 
 
-def measure(fn, args, repeats):
+def compile_program(fn, args):
+    """(compiled, compile seconds, XLA's planned peak bytes: temporaries + outputs + arguments)."""
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
     mem = compiled.memory_analysis()
-    peak = mem.temp_size_in_bytes + mem.output_size_in_bytes + mem.argument_size_in_bytes
-    times = []
+    jax.block_until_ready(compiled(*args))  # warm up
+    return compiled, compile_s, mem.temp_size_in_bytes + mem.output_size_in_bytes + mem.argument_size_in_bytes
+
+
+def measure(programs: dict, args, repeats: int) -> dict:
+    """Each compiled program run once per round, `repeats` rounds (the machine's changes of speed fall
+    on all of them): {label: (compile s, median s, min s, max s, peak bytes, median over the rounds
+    of the run's time over the first program's in the same round)}."""
+    times = {label: [] for label in programs}
     for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return compile_s, statistics.median(times), min(times), max(times), peak
+        for label, (compiled, _, _) in programs.items():
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times[label].append(time.perf_counter() - start)
+    first = times[next(iter(programs))]
+    return {label: (compile_s, statistics.median(times[label]), min(times[label]), max(times[label]), peak,
+                    statistics.median([t / f for t, f in zip(times[label], first, strict=True)]))
+            for label, (_, compile_s, peak) in programs.items()}
 
 
 def main(argv=None):
@@ -56,20 +70,21 @@ def main(argv=None):
     inputs = (exp.particles, exp.params, exp.dt)
     print(f"{args.config}: {exp.particles.num} particles, {args.steps} steps, {exp.config.precision}; "
           f"jax {jax.__version__}, {jax.devices()[0].platform}, "
-          f"{platform.processor() or platform.machine()}; median of {args.repeats} (min, max)")
+          f"{platform.processor() or platform.machine()}; "
+          f"median of {args.repeats} interleaved rounds (min, max)")
     print(f"{'':28s} {'compile s':>9s} {'run s':>8s} {'(min, max)':>16s} {'vs forward':>10s} "
           f"{'memory MB':>10s} {'vs forward':>10s}")
-    forward = experiment_objective(exp, "final_kinetic_energy")
-    base = measure(forward, inputs, args.repeats)
-    rows = [("forward", base)]
+    programs = {"forward": compile_program(experiment_objective(exp, "final_kinetic_energy"), inputs)}
     for k in [args.steps, *args.checkpoints]:
         adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=k)
         f = experiment_objective(exp, "final_kinetic_energy", adjoint=adjoint)
         label = f"gradient, checkpoints={k}" + (" (all)" if k == args.steps else "")
-        rows.append((label, measure(jax.grad(f, argnums=1), inputs, args.repeats)))
-    for label, (c, med, lo, hi, peak) in rows:
-        print(f"{label:28s} {c:9.2f} {med:8.2f} ({lo:6.2f}, {hi:6.2f}) {med / base[1]:9.2f}x "
-              f"{peak / 2**20:10.1f} {peak / base[4]:9.2f}x", flush=True)
+        programs[label] = compile_program(jax.grad(f, argnums=1), inputs)
+    rows = list(measure(programs, inputs, args.repeats).items())
+    base_peak = rows[0][1][4]
+    for label, (c, med, lo, hi, peak, ratio) in rows:
+        print(f"{label:28s} {c:9.2f} {med:8.2f} ({lo:6.2f}, {hi:6.2f}) {ratio:9.2f}x "
+              f"{peak / 2**20:10.1f} {peak / base_peak:9.2f}x", flush=True)
     return rows
 
 

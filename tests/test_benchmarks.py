@@ -36,6 +36,37 @@ def test_gradient_cost_runs(capsys):
     assert "memory MB" in capsys.readouterr().out
 
 
+
+def test_gradient_cost_ratio_is_the_median_of_the_rounds(monkeypatch):
+    """A gradient's "vs forward" is the median over the rounds of its time over the forward run's in
+    the same round, with made-up run times on a fake clock: the forward takes 1, 1 and 4 s, the
+    gradient 3, 4 and 4 s, so the rounds' ratios are 3, 4 and 1 (median 3) where the ratio of the
+    medians would be 4. Every program runs once per round, in order."""
+    measure = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["measure"]
+    clock, order = [0.0], []
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter():
+            return clock[0]
+
+    def program(label, seconds):
+        seconds = list(seconds)
+
+        def run(*args):
+            order.append(label)
+            clock[0] += seconds.pop(0)
+            return 0.0
+        return run
+
+    monkeypatch.setitem(measure.__globals__, "time", FakeTime)
+    programs = {"forward": (program("forward", [1.0, 1.0, 4.0]), 2.0, 100),
+                "gradient": (program("gradient", [3.0, 4.0, 4.0]), 5.0, 700)}
+    rows = measure(programs, (), 3)
+    assert order == ["forward", "gradient"] * 3
+    assert rows["forward"] == (2.0, 1.0, 1.0, 4.0, 100, 1.0)
+    assert rows["gradient"] == (5.0, 4.0, 3.0, 4.0, 700, 3.0)
+
 @pytest.mark.slow  # make test-all
 def test_fluid_step_runs(capsys):
     rows = runpy.run_path("benchmarks/fluid_step.py", run_name="bench")["main"](
