@@ -8,7 +8,7 @@ recomputation) and each --checkpoints value. Memory is XLA's plan for the compil
 (``compiled.memory_analysis()``: temporaries + outputs + arguments), the peak the run allocates
 beyond the Python process. Each function is compiled once (timed apart) and warmed up; then
 --repeats rounds run each once, and a gradient's "vs forward" is the median over the rounds of its
-time over the forward run's in the same round (this machine's speed moves by up to 1.5x between
+time over the forward run's in the same round (this machine's speed moved by up to 2x within
 minutes). Times are medians with min and max.
 
     python benchmarks/gradient_cost.py [--config configs/mpm88.toml] [--steps 2000] [--checkpoints 64 16]
