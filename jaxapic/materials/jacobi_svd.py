@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..rotation import cross, determinant
+from ..rotation import cross, determinant, matmul
 
 SWEEPS = 6
 _PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -87,6 +87,7 @@ def jacobi_signed_svd_3d(F: Float[Array, "3 3"]):
     w = A[1] - _dot(A[1], u1) * u1
     u2 = _unit_or_orthogonal(w, jnp.sqrt(_dot(w, w)), u1)
     u3 = cross(u1, u2)
-    # sigma_i = u_i . F v_i (F v_i entry by entry): the third carries the sign of det F
-    sigma = jnp.stack([_dot(u, sum(F[:, k] * V[k, i] for k in range(3))) for i, u in enumerate((u1, u2, u3))])
+    # sigma_i = u_i . F v_i: the third carries the sign of det F
+    FV = matmul(F, V)
+    sigma = jnp.stack([_dot(u, FV[:, i]) for i, u in enumerate((u1, u2, u3))])
     return jnp.stack([u1, u2, u3], axis=1), sigma, V.T
