@@ -29,7 +29,6 @@ from .schemes.base import (
     GridSample,
     SchemeParams,
     TransferScheme,
-    gather_from_nodes,
     p2g_scatter,
 )
 
@@ -129,7 +128,7 @@ def face_sample(stencils: tuple[Stencil, ...], before: FaceState, after: FaceSta
     """The `GridSample` of the face velocities: one block per component (with `mac`, each block's
     face grid and P2G masses, for `GridSample.project`)."""
     nodes = None if mac is None else list(zip(mac.face_grids, before.mass, strict=True))
-    return GridSample([(st, gather_from_nodes(u[None], st), gather_from_nodes(u0[None], st))
+    return GridSample([(st, u[None], u0[None])
                        for st, u, u0 in zip(stencils, after.velocity, before.velocity, strict=True)], nodes)
 
 
@@ -152,5 +151,5 @@ def g2p_rows(scheme: TransferScheme, particles: Particles, before: FaceState, af
 def interpolate_velocity(velocity: tuple, x: Float[Array, "n d"], mac: MACGrid, kernel: Kernel):
     """The face velocity field at positions x, (n, d): component a interpolated from its faces."""
     stencils = mac.stencils_rows(x.T, kernel)
-    return GridSample([(st, gather_from_nodes(u[None], st), None)
+    return GridSample([(st, u[None], None)
                        for st, u in zip(stencils, velocity, strict=True)]).velocity().T

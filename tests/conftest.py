@@ -90,3 +90,15 @@ def pytest_configure(config):
 def pytest_sessionfinish(session):
     if _OWNS_CACHE:  # the controller, after every worker is done
         shutil.rmtree(COMPILATION_CACHE, ignore_errors=True)
+
+
+def primitives(jaxpr, found=None) -> dict[str, int]:
+    """How often each primitive occurs in a jaxpr, the jaxprs of its loops and calls included."""
+    found = {} if found is None else found
+    for eqn in jaxpr.eqns:
+        found[eqn.primitive.name] = found.get(eqn.primitive.name, 0) + 1
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", value)
+            if hasattr(inner, "eqns"):
+                primitives(inner, found)
+    return found

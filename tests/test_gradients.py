@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DISKS32
+from conftest import DISKS32, primitives
 from jax.test_util import check_grads
 
 from jaxapic import SCHEMES, Grid, make_particles, make_scheme
@@ -35,18 +35,6 @@ def tiny_particles(d: int, n: int = 5, seed: int = 0):
     return make_particles(rng.uniform(0.4, 0.6, (n, d)), rng.normal(size=(n, d)),
                           mass=rng.uniform(0.5, 1.5, n), volume=np.full(n, 1e-2),
                           C=rng.normal(size=(n, d, d)), F=F, J=np.linalg.det(F))
-
-
-def primitives(jaxpr, found=None) -> dict[str, int]:
-    """How often each primitive occurs in a jaxpr, the jaxprs of its loops and calls included."""
-    found = {} if found is None else found
-    for eqn in jaxpr.eqns:
-        found[eqn.primitive.name] = found.get(eqn.primitive.name, 0) + 1
-        for value in eqn.params.values():
-            inner = getattr(value, "jaxpr", value)
-            if hasattr(inner, "eqns"):
-                primitives(inner, found)
-    return found
 
 
 # PolyPIC's modes take static multi-row slices of its stencil tables (13 pads in 2D): left out

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import GRIDS
+from conftest import GRIDS, primitives
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -404,3 +404,25 @@ def test_pic_flip_ratio_vmap_and_grad(kernel, grid, cloud):
     assert not np.allclose(vs[0], vs[3])
     np.testing.assert_allclose(grads, (ke_plus - ke_minus) / (2 * h), rtol=1e-8, atol=1e-10)
     assert np.abs(np.asarray(grads)).max() > 1e-3
+
+
+# the node fields each scheme's G2P reads: the updated grid velocity, and FLIP's blend (one combined
+# field), or with ASFLIP and XPIC the velocity before the update as well (XPIC's projections aside)
+FIELDS_READ = {"pic": 1, "flip": 1, "pic_flip": 1, "apic": 1, "asflip": 2, "xpic": 2}
+
+
+@pytest.mark.parametrize("name", FIELDS_READ)
+def test_g2p_gathers_only_the_node_fields_its_rule_reads(name):
+    """G2P gathers each node field it reads once and no other (``GridSample.gathered``, lazy): PIC,
+    APIC and the FLIP blend (``GridSample.blend``, a v_p + sum_i w_ip (v~_i - a v_i)) one gather,
+    ASFLIP two. A gather of the unused field, or a blend written as `change` plus `velocity`, adds
+    one (each gather was 10-25% of a step, docs/performance.md)."""
+    grid = jaxapic.Grid((8, 8), 0.125)
+    scheme = jaxapic.make_scheme(name, "quadratic")
+    p = scheme.prepare(jaxapic.make_particles(np.random.default_rng(0).uniform(0.3, 0.7, (6, 2)),
+                                              np.zeros((6, 2)), mass=1.0, volume=1e-2))
+    before = scheme.p2g(p, grid)
+    jaxpr = jax.make_jaxpr(lambda q, b, a: scheme.g2p(q, b, a, grid, params()))(p, before, before).jaxpr
+    # XPIC's projections gather inside a fori_loop: counted once, beside the two fields
+    extra = 1 if name == "xpic" else 0
+    assert primitives(jaxpr).get("gather", 0) == FIELDS_READ[name] + extra

@@ -31,7 +31,7 @@ from ..kernels import inertia_diagonal, inside_bounds, stencil_rows
 from ..particles import Particles, from_rows, to_rows
 from ..physics.forces import grid_force, mls_stress_momentum
 from ..rotation import components, determinant, matmul, trace
-from ..schemes.base import GridSample, gather_from_nodes, gradient_of_interpolant, safe_divide
+from ..schemes.base import GridSample, safe_divide
 from ..state import Params, State
 from .base import Dynamics
 
@@ -107,7 +107,7 @@ class Collocated(Dynamics):
                 if mls:
                     grad_v = moved.C
                 else:
-                    grad_v = gradient_of_interpolant(st, gather_from_nodes(after.velocity, st))
+                    grad_v = sample.gradient()
                 F = p.F + dt * matmul(grad_v, p.F)  # (I + dt grad v) F
                 # moved.internal: the scheme's G2P state (PolyPIC's modes) beside the material's
                 F, internal = return_mapping(material, F, moved.internal, params.material)

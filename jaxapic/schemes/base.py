@@ -70,14 +70,15 @@ def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "k s n"], grid: G
 
 def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Array, "k s n"]:
     """The node values of a k-component field (component-major) at every stencil node, (k, s, n);
-    0 outside the grid. One flat scalar gather per component, from the field with one 0 appended
-    at flat index ``num_nodes`` (where `st.flat` puts the nodes outside the grid): every index is
-    in bounds, so the gather needs no bounds checks (3-4% of a step of every scheme, mpm88 at
-    8192 particles, measured against ``mode="fill"``)."""
-    def padded(u):
-        return jnp.concatenate([u.reshape(-1), jnp.zeros(1, u.dtype)])
-
-    return jnp.stack([padded(u).at[st.flat].get(mode="promise_in_bounds") for u in components(field)])
+    0 outside the grid. One gather of k-vectors from the field laid out node-major, (num_nodes + 1,
+    k), with a row of 0 appended at flat index ``num_nodes`` (where `st.flat` puts the nodes outside
+    the grid): every index is in bounds, so the gather needs no bounds checks (3-4% of a step of
+    every scheme, mpm88 at 8192 particles, measured against ``mode="fill"``), and each index fetches
+    the k components side by side (one gather of k-vectors ran a step 5-9% faster than k scalar
+    gathers for pic, apic, mls_mpm and asflip, docs/performance.md)."""
+    k = field.shape[0]
+    table = jnp.concatenate([field.reshape(k, -1), jnp.zeros((k, 1), field.dtype)], axis=1).T
+    return jnp.moveaxis(table.at[st.flat].get(mode="promise_in_bounds"), -1, 0)
 
 
 def interpolate(st: Stencil, v_nodes: Float[Array, "k s n"]) -> Float[Array, "k n"]:
@@ -106,12 +107,13 @@ def apply_matrix(A: Float[Array, "k d n"], vectors: Float[Array, "d s n"]) -> Fl
 class GridSample:
     """What G2P reads from the grid at the particles, for velocity components that may each live on
     their own nodes (collocated: one block of d components; MAC: d blocks of one component).
-    Everything is component-major: vectors (d, n), matrices (d, d, n).
+    Everything it returns is component-major: vectors (d, n), matrices (d, d, n).
 
-    `blocks` is a list of (stencil, after, before): the stencil of the block's nodes and the node
-    values of its k components gathered there, (k, s, n), after and before the grid update
-    (`before` may be None where only the updated field is read: it is needed by `change` and
-    `velocity_before` alone).
+    `blocks` is a list of (stencil, after, before): the stencil of the block's nodes and its k
+    velocity components on those nodes, (k, *shape), after and before the grid update (`before`
+    may be None where only the updated field is read). Each field is gathered at the stencil
+    nodes on its first use (`gathered`), so G2P gathers `before` only for the schemes that read it
+    (`velocity_before`, `change`); `blend` reads a combination of the two through one gather.
 
     `nodes`, where given, is a list of (grid, node mass) per block: the block's node grid and its
     masses m_i after P2G, (*shape,). With them `project` maps per-particle values through the grid
@@ -122,48 +124,70 @@ class GridSample:
         self.blocks = blocks
         self.nodes = nodes
         self.particle_axis = particle_axis
+        self._gathered = {}
 
     @classmethod
     def collocated(cls, st: Stencil, before: GridRows, after: GridRows, grid: Grid | None = None,
                    particle_axis: str | None = None) -> GridSample:
         """The sample of one stencil; with `grid`, `project` works (node masses ``before.mass``)."""
-        blocks = [(st, gather_from_nodes(after.velocity, st), gather_from_nodes(before.velocity, st))]
         nodes = None if grid is None else [(grid, before.mass)]
-        return cls(blocks, nodes, particle_axis)
+        return cls([(st, after.velocity, before.velocity)], nodes, particle_axis)
+
+    def gathered(self, field: str = "after") -> list:
+        """Per block, (stencil, its `field`, "after" or "before" the update, at the stencil nodes,
+        (k, s, n)); each field is gathered on its first use only (two gathers of k components ran
+        ASFLIP's step 7% faster than one of 2k, docs/performance.md)."""
+        if field not in self._gathered:
+            position = {"after": 1, "before": 2}[field]
+            if any(block[position] is None for block in self.blocks):
+                raise ValueError(f"GridSample: the grid velocity {field} the update is read, but a block has "
+                                 "none (its before is None)")
+            self._gathered[field] = [(block[0], gather_from_nodes(block[position], block[0]))
+                                     for block in self.blocks]
+        return self._gathered[field]
 
     @property
     def ndim(self) -> int:
         return self.blocks[0][0].inertia.shape[0]
 
-    def _rows(self, f):
-        return jnp.concatenate([f(st, after, before) for st, after, before in self.blocks], axis=0)
+    def _rows(self, f, field: str = "after"):
+        return jnp.concatenate([f(st, values) for st, values in self.gathered(field)], axis=0)
 
     def velocity(self) -> Float[Array, "d n"]:
         """sum_i w_ip v~_i, the PIC velocity."""
-        return self._rows(lambda st, after, before: interpolate(st, after))
+        return self._rows(interpolate)
 
     def velocity_before(self) -> Float[Array, "d n"]:
         """sum_i w_ip v_i, the grid velocity after P2G (before the update) at the particles."""
-        return self._rows(lambda st, after, before: interpolate(st, before))
+        return self._rows(interpolate, "before")
 
     def change(self) -> Float[Array, "d n"]:
         """sum_i w_ip (v~_i - v_i), FLIP's increment."""
-        return self._rows(lambda st, after, before: interpolate(st, after - before))
+        return jnp.concatenate([interpolate(st, after - before) for (st, after), (_, before)
+                                in zip(self.gathered("after"), self.gathered("before"), strict=True)], axis=0)
+
+    def blend(self, ratio) -> Float[Array, "d n"]:
+        """sum_i w_ip (v~_i - a v_i) for a blend ratio a, the grid part of the PIC/FLIP blend
+        (a (sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i), through one gather of the
+        combined node field instead of two (FLIP's step 0.76x the time, docs/performance.md)."""
+        if any(before is None for _, _, before in self.blocks):
+            raise ValueError("GridSample.blend reads the grid velocity before the update, which was not "
+                             "given (a block's before is None)")
+        return jnp.concatenate([interpolate(st, gather_from_nodes(after - ratio * before, st))
+                                for st, after, before in self.blocks], axis=0)
 
     def affine_moment(self) -> Float[Array, "d d n"]:
         """B_p, row a = sum_i w_iap v~_ia d_iap^T over component a's nodes."""
-        return self._rows(lambda st, after, before: affine_moment(st, after))
+        return self._rows(affine_moment)
 
     def gradient(self) -> Float[Array, "d d n"]:
         """Row a = sum_i v~_ia (grad w_iap)^T: the gradient of the interpolated field."""
-        return self._rows(lambda st, after, before: gradient_of_interpolant(st, after))
+        return self._rows(gradient_of_interpolant)
 
     def inertia(self) -> Float[Array, "d d n"]:
         """Row a = the diagonal of D_p over component a's nodes."""
-        def rows(st, after, before):
-            return jnp.broadcast_to(st.inertia, (len(after), *st.inertia.shape))
-
-        return self._rows(rows)
+        return jnp.concatenate([jnp.broadcast_to(st.inertia, (len(after), *st.inertia.shape))
+                                for st, after, _ in self.blocks], axis=0)
 
     def project(self, values: Float[Array, "d n"], mass: Float[Array, " n"]) -> Float[Array, "d n"]:
         """P u: per-particle values u (one row per velocity component) through P2G with masses

@@ -238,7 +238,7 @@ class PolyPIC(TransferScheme):
             return super().g2p_sample(particles, sample, params)
         support = self.kernel.support
         linear = np.asarray([support ** (d - 1 - b) for b in range(d)])  # the flat indices of t_b
-        every = jnp.concatenate([fit_modes(st, self.kernel, after) for st, after, _ in sample.blocks])
+        every = jnp.concatenate([fit_modes(st, self.kernel, after) for st, after in sample.gathered()])
         v, C = every[:, 0], every[:, linear]  # static takes
         carried = self.carries_moment and particles.B is not None
         return particles.replace(v=v, C=C, B=C * sample.inertia() if carried else None,
