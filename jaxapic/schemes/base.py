@@ -74,8 +74,9 @@ def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Ar
     k), with a row of 0 appended at flat index ``num_nodes`` (where `st.flat` puts the nodes outside
     the grid): every index is in bounds, so the gather needs no bounds checks (3-4% of a step of
     every scheme, mpm88 at 8192 particles, measured against ``mode="fill"``), and each index fetches
-    the k components side by side (one gather of k-vectors ran a step 5-9% faster than k scalar
-    gathers for pic, apic, mls_mpm and asflip, docs/performance.md)."""
+    the k components side by side: against k scalar gathers, quadratic steps took 0.85-0.96x the
+    time (pic, apic, asflip; mls_mpm the same), the gradients' forward loop of mpm88 0.75x, and
+    cubic steps the same (docs/performance.md)."""
     k = field.shape[0]
     table = jnp.concatenate([field.reshape(k, -1), jnp.zeros((k, 1), field.dtype)], axis=1).T
     return jnp.moveaxis(table.at[st.flat].get(mode="promise_in_bounds"), -1, 0)
@@ -169,7 +170,8 @@ class GridSample:
     def blend(self, ratio) -> Float[Array, "d n"]:
         """sum_i w_ip (v~_i - a v_i) for a blend ratio a, the grid part of the PIC/FLIP blend
         (a (sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i), through one gather of the
-        combined node field instead of two (FLIP's step 0.76x the time, docs/performance.md)."""
+        combined node field instead of two (FLIP's step went from 1.28-1.32x PIC's to 0.92-0.94x,
+        docs/performance.md)."""
         if any(before is None for _, _, before in self.blocks):
             raise ValueError("GridSample.blend reads the grid velocity before the update, which was not "
                              "given (a block's before is None)")

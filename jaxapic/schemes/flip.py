@@ -21,7 +21,7 @@ from .base import GridSample, TransferScheme
 def blend_velocity(v, sample: GridSample, ratio):
     """The PIC/FLIP blend of ratio a of particle velocities v (d, n), rearranged as
     a v_p + sum_i w_ip (v~_i - a v_i) so that G2P gathers one node field (``GridSample.blend``);
-    a = 1 is FLIP, a = 0 PIC (to round-off)."""
+    a = 1 is FLIP, a = 0 is exactly PIC."""
     return ratio * v + sample.blend(ratio)
 
 
