@@ -70,16 +70,14 @@ def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "k s n"], grid: G
 
 def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Array, "k s n"]:
     """The node values of a k-component field (component-major) at every stencil node, (k, s, n);
-    0 outside the grid. One gather of k-vectors from the field laid out node-major, (num_nodes + 1,
-    k), with a row of 0 appended at flat index ``num_nodes`` (where `st.flat` puts the nodes outside
-    the grid): every index is in bounds, so the gather needs no bounds checks (3-4% of a step of
-    every scheme, mpm88 at 8192 particles, measured against ``mode="fill"``), and each index fetches
-    the k components side by side: against k scalar gathers, quadratic steps took 0.85-0.96x the
-    time (pic, apic, asflip; mls_mpm the same), the gradients' forward loop of mpm88 0.75x, and
-    cubic steps the same (docs/performance.md)."""
-    k = field.shape[0]
-    table = jnp.concatenate([field.reshape(k, -1), jnp.zeros((k, 1), field.dtype)], axis=1).T
-    return jnp.moveaxis(table.at[st.flat].get(mode="promise_in_bounds"), -1, 0)
+    0 outside the grid. One flat scalar gather per component, from the field with one 0 appended
+    at flat index ``num_nodes`` (where `st.flat` puts the nodes outside the grid): every index is
+    in bounds, so the gather needs no bounds checks (3-4% of a step of every scheme, mpm88 at
+    8192 particles, measured against ``mode="fill"``)."""
+    def padded(u):
+        return jnp.concatenate([u.reshape(-1), jnp.zeros(1, u.dtype)])
+
+    return jnp.stack([padded(u).at[st.flat].get(mode="promise_in_bounds") for u in components(field)])
 
 
 def interpolate(st: Stencil, v_nodes: Float[Array, "k s n"]) -> Float[Array, "k n"]:
@@ -136,8 +134,7 @@ class GridSample:
 
     def gathered(self, field: str = "after") -> list:
         """Per block, (stencil, its `field`, "after" or "before" the update, at the stencil nodes,
-        (k, s, n)); each field is gathered on its first use only (two gathers of k components ran
-        ASFLIP's step 7% faster than one of 2k, docs/performance.md)."""
+        (k, s, n)); each field is gathered on its first use only."""
         if field not in self._gathered:
             position = {"after": 1, "before": 2}[field]
             if any(block[position] is None for block in self.blocks):
