@@ -426,3 +426,27 @@ def test_g2p_gathers_only_the_node_fields_its_rule_reads(name):
     # XPIC's projections gather inside a fori_loop: counted once, beside the two fields
     extra = 1 if name == "xpic" else 0
     assert primitives(jaxpr).get("gather", 0) == FIELDS_READ[name] + extra
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_vector_and_scalar_gathers_fetch_the_same_values(d, monkeypatch):
+    """`gather_from_nodes` fetches a field as one gather of k-vectors up to VECTOR_GATHER_BYTES of
+    values and as k scalar gathers above: both give the same (k, s, n) values, 0 at the nodes
+    outside the grid."""
+    from jaxapic.kernels import stencil_rows
+    from jaxapic.schemes import base
+
+    grid = jaxapic.Grid((6,) * d, 1 / 6)
+    rng = np.random.default_rng(d)
+    x = jnp.asarray(rng.uniform(-0.1, 1.1, (d, 40)))  # some stencils reach past the grid
+    st = stencil_rows(x, grid, jaxapic.KERNELS["quadratic"])
+    field = jnp.asarray(rng.normal(size=(d, *grid.shape)))
+    vector = base.gather_from_nodes(field, st)
+    monkeypatch.setattr(base, "VECTOR_GATHER_BYTES", 0)
+    scalar = base.gather_from_nodes(field, st)
+    np.testing.assert_array_equal(vector, scalar)
+    outside = np.asarray(st.flat) == grid.num_nodes
+    assert outside.any() and np.all(np.asarray(scalar)[:, outside] == 0)
+    flat = np.asarray(field).reshape(d, -1)
+    inside = ~outside
+    np.testing.assert_array_equal(np.asarray(scalar)[:, inside], flat[:, np.asarray(st.flat)[inside]])

@@ -68,12 +68,28 @@ def scatter_vectors_to_nodes(st: Stencil, values: Float[Array, "k s n"], grid: G
     return jnp.stack([scatter_to_nodes(st, component, grid) for component in components(values)])
 
 
+# the largest gathered block, k * s * n values in bytes, that `gather_from_nodes` fetches as one
+# gather of k-vectors (below: k scalar gathers); about what stays in a core's L2 cache
+VECTOR_GATHER_BYTES = 1 << 20
+
+
 def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Array, "k s n"]:
     """The node values of a k-component field (component-major) at every stencil node, (k, s, n);
-    0 outside the grid. One flat scalar gather per component, from the field with one 0 appended
-    at flat index ``num_nodes`` (where `st.flat` puts the nodes outside the grid): every index is
-    in bounds, so the gather needs no bounds checks (3-4% of a step of every scheme, mpm88 at
-    8192 particles, measured against ``mode="fill"``)."""
+    0 outside the grid. The field gets one 0 appended at flat index ``num_nodes`` (where `st.flat`
+    puts the nodes outside the grid): every index is in bounds, so the gather needs no bounds
+    checks (3-4% of a step of every scheme, mpm88 at 8192 particles, measured against
+    ``mode="fill"``).
+
+    Up to `VECTOR_GATHER_BYTES` of gathered values, one gather of k-vectors from the field laid out
+    node-major, (num_nodes + 1, k); above, one flat scalar gather per component. The same values
+    either way. The vector gather ran the 8192-particle steps up to 15% faster (quadratic asflip;
+    the gradients' mpm88 forward loop 0.75x the time) and the larger ones up to 9% slower (262144
+    particles 1.05-1.07x, the 3D elastic block 1.04-1.09x): docs/performance.md."""
+    k, (s, n) = field.shape[0], st.flat.shape
+    if k * s * n * field.dtype.itemsize <= VECTOR_GATHER_BYTES:
+        table = jnp.concatenate([field.reshape(k, -1), jnp.zeros((k, 1), field.dtype)], axis=1).T
+        return jnp.moveaxis(table.at[st.flat].get(mode="promise_in_bounds"), -1, 0)
+
     def padded(u):
         return jnp.concatenate([u.reshape(-1), jnp.zeros(1, u.dtype)])
 
