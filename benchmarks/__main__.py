@@ -9,12 +9,14 @@
 2. Every scheme x kernel at (8192, 128^2) on the same fluid (classical MPM stress for the schemes
    other than mls_mpm), the schemes of one kernel timed interleaved, round by round, with the
    ratio to PIC of the same kernel (the median over the rounds) and cubic / quadratic.
-3. Forward + reverse through 500 steps of mpm88 (8192, 128^2) against the forward run
-   (``benchmarks/gradient_cost.py``).
+3. Forward + reverse through 500 steps of mpm88 (8192, 128^2) against the forward run, with every
+   state stored and with 16 and 40 checkpoints (``benchmarks/gradient_cost.py``).
 4. With ``--peers`` (``pip install -e '.[bench]'``): the same mpm88 step written for Taichi and for
    Warp on the CPU (``benchmarks/peers``), first checked against jaxapic's trajectory in float64
    (max position difference after 1000 steps), then timed interleaved with jaxapic on the same
-   particles, with the ratios taken round by round.
+   particles, with the ratios taken round by round: at the three mpm88 sizes, one process each.
+
+5. The targets of issue 13, each with what this run measured and whether it is met (`targets_table`).
 
 All timings are float32, medians of --repeats runs with min and max, compile time apart, with
 ``block_until_ready``. ``--tiny`` runs everything at toy sizes (the smoke test).
@@ -43,13 +45,15 @@ from jaxapic.app.reports import markdown_table, write_text  # noqa: E402
 FULL = {"sizes": [("mpm88", 8192, 128, 100), ("mpm88", 32768, 256, 40), ("mpm88", 262144, 512, 8),
                   ("elastic block 3D", 32768, 64, 10)],
         "schemes": (8192, 128, 100), "scheme_names": tuple(SCHEMES), "kernels": tuple(KERNELS),
-        "gradient": (8192, 128, 500), "peers": [(8192, 128), (32768, 256)], "peer_steps": 200,
+        "gradient": (8192, 128, 500), "checkpoints": (16, 40),
+        # (particles, cells, steps per run) of the peers' interleaved timing
+        "peers": [(8192, 128, 200), (32768, 256, 200), (262144, 512, 20)],
         "trajectory_steps": 1000}
 # --tiny: one program, compiled once: the sizes case is the schemes table's one case (mls_mpm, the
 # mpm88 scheme), which loads the subprocess's compile from the tests' persistent cache (in_subprocess)
 TINY = {"sizes": [("mpm88", 256, 16, 2)], "schemes": (256, 16, 2),
         "scheme_names": ("mls_mpm",), "kernels": ("quadratic",), "gradient": (256, 16, 4),
-        "peers": [(256, 16)], "peer_steps": 2, "trajectory_steps": 5}
+        "checkpoints": (2,), "peers": [(256, 16, 2)], "trajectory_steps": 5}
 CONFIGS = {"mpm88": ("configs/mpm88.toml", mpm88), "elastic block 3D": ("configs/falling_block.toml",
                                                                         elastic_block_3d)}
 
@@ -126,19 +130,29 @@ def schemes_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
         rows.append([name, kernel, rate(s), f"{r['compile_s']:.2f}", vs_pic, cubic])
     header = ["scheme", "kernel", "steps/s, median (min, max)", "compile s",
               "step time / pic's (median of the rounds)", "step time / quadratic's"]
-    return markdown_table(header, rows, left=2), list(results.values())
+    measured = [{"scheme": name, "kernel": kernel, "vs_pic": ratios.get((name, kernel)), **r}
+                for (name, kernel), r in results.items()]
+    return markdown_table(header, rows, left=2), measured
 
 
-def gradient_table(plan, repeats: int) -> list[str]:
+def gradient_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
+    """The gradient through plan["gradient"]'s steps with every state stored and with each of
+    plan["checkpoints"], against the forward run (``benchmarks/gradient_cost.py``)."""
     particles, cells, steps = plan["gradient"]
-    args = ["--steps", str(steps), "--repeats", str(repeats), "--checkpoints", "16"]
+    args = ["--steps", str(steps), "--repeats", str(repeats),
+            "--checkpoints", *map(str, plan["checkpoints"])]
     for item in mpm88(particles, cells):
         args += ["--set", item]
     rows = runpy.run_path("benchmarks/gradient_cost.py", run_name="bench")["main"](args)
-    return markdown_table(["run", "compile s", "run s, median (min, max)",
-                           "vs forward (median of the rounds)", "memory MB"],
-                          [[label, f"{c:.2f}", f"{med:.3f} ({lo:.3f}, {hi:.3f})", f"{ratio:.2f}",
-                            f"{peak / 1e6:.1f}"] for label, (c, med, lo, hi, peak, ratio) in rows], left=1)
+    forward_peak = rows[0][1][4]
+    measured = [{"run": label, "compile_s": c, "seconds": med, "vs_forward": ratio,
+                 "memory_vs_forward": peak / forward_peak} for label, (c, med, lo, hi, peak, ratio) in rows]
+    table = markdown_table(["run", "compile s", "run s, median (min, max)",
+                            "vs forward (median of the rounds)", "memory MB", "memory vs forward"],
+                           [[label, f"{c:.2f}", f"{med:.3f} ({lo:.3f}, {hi:.3f})", f"{ratio:.2f}",
+                             f"{peak / 1e6:.1f}", f"{peak / forward_peak:.2f}"]
+                            for label, (c, med, lo, hi, peak, ratio) in rows], left=1)
+    return table, measured
 
 
 def peers_tables(plan, repeats: int) -> list[str]:
@@ -149,19 +163,67 @@ def peers_tables(plan, repeats: int) -> list[str]:
     lines = [f"Trajectory check (float64, configs/mpm88.toml, {steps} steps, same initial particles):", ""]
     lines += markdown_table(["peer", "max position difference to jaxapic"],
                             [[name, f"{d:.2e}"] for name, d in differences.items()], left=1)
-    results = in_subprocess(
-        "import json; from benchmarks.peers.timing import time_peers; "
-        f"print(json.dumps(time_peers({plan['peers']!r}, repeats={repeats}, steps={plan['peer_steps']})))")
+    results = []
+    for particles, cells, steps in plan["peers"]:
+        results += in_subprocess(
+            "import json; from benchmarks.peers.timing import time_peers; "
+            f"print(json.dumps(time_peers([({particles}, {cells})], repeats={repeats}, steps={steps})))")
     rows = []
     for res in results:
         for name, s in res["steps_per_s"].items():
             ratio = res["ratio"].get(name)
             rows.append([res["particles"], f"{res['cells']}²", name, rate(s, 0),
                          f"{res['compile_s'][name]:.2f}", "" if ratio is None else rate(ratio, 2)])
-    lines += ["", f"Interleaved timing (float32, {plan['peer_steps']} steps per run, {repeats} rounds):", ""]
+    runs = ", ".join(f"{steps} steps per run at {particles} particles"
+                     for particles, _, steps in plan["peers"])
+    lines += ["", f"Interleaved timing (float32, {runs}, {repeats} rounds):", ""]
     lines += markdown_table(["particles", "grid", "code", "steps/s, median (min, max)", "compile s",
                              "jaxapic / code, median (min, max)"], rows, left=3)
-    return lines
+    return lines, results
+
+
+# issue 13's targets: jaxapic's steps/s over each peer's (at every size timed), a scheme's step time
+# over PIC's with the same kernel, the gradient's time and memory over the forward run's, and the
+# compile time of the mpm88 loop (seconds)
+PEER_TARGETS = {"warp": 1.2, "taichi": 1.5, "taichi_chunked": 1.0}
+PEER_NAMES = {"warp": "Warp CPU", "taichi": "Taichi CPU (atomic)",
+              "taichi_chunked": "Taichi, per-thread grids"}
+SCHEME_LIMIT, GRADIENT_LIMIT, GRADIENT_MEMORY_LIMIT, MPM88_COMPILE_LIMIT = 1.3, 4.0, 10.0, 5.0
+
+
+def targets_table(measured: dict) -> list[str]:
+    """Every target the sections that ran can judge, with what they measured and whether it is met:
+    `measured` holds each section's results (`sizes_table`, `schemes_table`, `gradient_table`,
+    `peers_tables`) under its name."""
+    rows = []
+    for res in measured.get("peers", []):
+        for name, target in PEER_TARGETS.items():
+            if name in res["ratio"]:
+                ratio = res["ratio"][name]["median"]
+                rows.append([f"jaxapic ≥ {target}× {PEER_NAMES[name]}, {res['particles']} particles, "
+                             f"{res['cells']}²", f"{ratio:.2f}×", "yes" if ratio >= target else "no"])
+    if measured.get("schemes"):
+        judged = [r for r in measured["schemes"] if r["vs_pic"] is not None]
+        above = [f"{r['scheme']} {r['kernel']} {r['vs_pic']:.2f}" for r in judged
+                 if r["vs_pic"] > SCHEME_LIMIT]
+        worst = max((r["vs_pic"] for r in judged), default=None)
+        if worst is not None:
+            rows.append([f"every scheme ≤ {SCHEME_LIMIT}× PIC's step time, same kernel",
+                         "above: " + ", ".join(above) if above else f"at most {worst:.2f}×",
+                         "no" if above else "yes"])
+    if measured.get("gradient"):
+        within = [r for r in measured["gradient"][1:] if r["memory_vs_forward"] <= GRADIENT_MEMORY_LIMIT]
+        every = "; ".join(f"{r['run']}: {r['vs_forward']:.2f}× the time, "
+                          f"{r['memory_vs_forward']:.1f}× the memory" for r in measured["gradient"][1:])
+        best = min((r["vs_forward"] for r in within), default=None)
+        rows.append([f"gradient ≤ {GRADIENT_LIMIT}× the forward run, memory ≤ "
+                     f"{GRADIENT_MEMORY_LIMIT:g}× the forward's",
+                     every, "yes" if best is not None and best <= GRADIENT_LIMIT else "no"])
+    for r in measured.get("sizes", []):
+        if r["case"] == "mpm88" and r["particles"] == 8192:
+            rows.append([f"compile: the mpm88 loop ≤ {MPM88_COMPILE_LIMIT:g} s", f"{r['compile_s']:.2f} s",
+                         "yes" if r["compile_s"] <= MPM88_COMPILE_LIMIT else "no"])
+    return markdown_table(["target", "measured", "met?"], rows, left=2)
 
 
 def main(argv=None):
@@ -181,30 +243,34 @@ def main(argv=None):
              f"{datetime.date.today().isoformat()}: {header}. float32; steps/s are medians of {args.repeats} "
              "runs (min, max), compile time apart, each run ended with `block_until_ready`.", ""]
     sections = args.sections.split(",")
+    measured = {}
     if "sizes" in sections:
         print("sizes:")
-        table, _ = sizes_table(plan, args.repeats)
+        table, measured["sizes"] = sizes_table(plan, args.repeats)
         lines += ["## Sizes (jaxapic run's loop: the step, diagnostics every time.diagnostics_every steps, "
                   "particles over one device per core)", "", *table, ""]
         print("\n".join(table))
     if "schemes" in sections:
         print("schemes x kernels:")
-        table, _ = schemes_table(plan, args.repeats)
+        table, measured["schemes"] = schemes_table(plan, args.repeats)
         particles, cells, steps = plan["schemes"]
         lines += [f"## Schemes x kernels (mpm88 scene, {particles} particles, {cells}², "
                   f"{steps} steps per run)", "", *table, ""]
         print("\n".join(table))
     if "gradient" in sections:
         print("gradient:")
-        table = gradient_table(plan, args.repeats)
+        table, measured["gradient"] = gradient_table(plan, args.repeats)
         particles, cells, steps = plan["gradient"]
         lines += [f"## Forward + reverse ({particles} particles, {cells}², {steps} steps, "
                   "d final KE / d params)", "", *table, ""]
     if args.peers:
         print("peers:")
-        table = peers_tables(plan, args.repeats)
+        table, measured["peers"] = peers_tables(plan, args.repeats)
         lines += ["## Against Taichi and Warp (CPU)", "", *table, ""]
         print("\n".join(table))
+    table = targets_table(measured)
+    lines += ["## Targets (issue 13), as this run measured them", "", *table, ""]
+    print("targets:\n" + "\n".join(table))
     write_text(args.out, lines)
     print(f"wrote {args.out}")
     return lines

@@ -85,7 +85,7 @@ def test_benchmark_suite_runs_at_toy_sizes(tmp_path, capsys):
     lines = main(["--tiny", "--repeats", "1", "--sections", "sizes,schemes", "--out", str(out)])
     text = out.read_text()
     assert text == "\n".join(lines) + "\n"
-    for heading in ("## Sizes", "## Schemes x kernels"):
+    for heading in ("## Sizes", "## Schemes x kernels", "## Targets"):
         assert heading in text
     assert text.count("| mpm88 | 256 | 16×16 | 2 |") == 1 and "elastic block 3D" not in text
     assert text.count("| mls_mpm | quadratic |") == 1 and "| pic |" not in text
@@ -131,6 +131,44 @@ def test_schemes_table_ratios(monkeypatch):
     assert order[3:9] == [("pic", "quadratic"), ("mls_mpm", "quadratic")] * 3
     lines, _ = bench.schemes_table({**plan, "scheme_names": ("mls_mpm",), "kernels": ("cubic",)}, 3)
     assert [c.strip() for c in lines[2].strip("|").split("|")][4:] == ["", ""]
+
+
+def test_targets_table_judges_each_target_from_the_measurements():
+    """The targets section says met or not from the numbers the sections measured: a peer ratio
+    at each size against its own target, every scheme's ratio to PIC against 1.3 (naming those
+    above), the gradient against 4x only among the runs within 10x the forward's memory, and the
+    mpm88 loop's compile time against 5 s; a section that did not run judges nothing."""
+    import benchmarks.__main__ as bench
+
+    ratio = lambda m: {"median": m, "min": m, "max": m}  # noqa: E731
+    measured = {
+        "peers": [{"particles": 8192, "cells": 128,
+                   "ratio": {"warp": ratio(1.25), "taichi": ratio(1.4), "taichi_chunked": ratio(1.0)}}],
+        "schemes": [{"scheme": "pic", "kernel": "cubic", "vs_pic": 1.0},
+                    {"scheme": "xpic", "kernel": "cubic", "vs_pic": 1.82},
+                    {"scheme": "mls_mpm", "kernel": "quadratic", "vs_pic": None}],
+        # 3.0x holds 46x the memory: only the 5.3x within 10x counts
+        "gradient": [{"run": "forward", "vs_forward": 1.0, "memory_vs_forward": 1.0},
+                     {"run": "all", "vs_forward": 3.0, "memory_vs_forward": 46.0},
+                     {"run": "40", "vs_forward": 5.3, "memory_vs_forward": 7.5}],
+        "sizes": [{"case": "mpm88", "particles": 8192, "compile_s": 2.9},
+                  {"case": "mpm88", "particles": 32768, "compile_s": 9.0}]}
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in bench.targets_table(measured)[2:]]
+    met = {r[0]: r[2] for r in rows}
+    assert len(rows) == 6
+    assert met["jaxapic ≥ 1.2× Warp CPU, 8192 particles, 128²"] == "yes"
+    assert met["jaxapic ≥ 1.5× Taichi CPU (atomic), 8192 particles, 128²"] == "no"
+    assert met["jaxapic ≥ 1.0× Taichi, per-thread grids, 8192 particles, 128²"] == "yes"
+    scheme_row = next(r for r in rows if r[0].startswith("every scheme"))
+    assert scheme_row[1:] == ["above: xpic cubic 1.82", "no"]
+    assert next(r for r in rows if r[0].startswith("gradient"))[2] == "no"
+    assert met["compile: the mpm88 loop ≤ 5 s"] == "yes"
+    measured["gradient"][2]["vs_forward"] = 3.9
+    measured["schemes"].pop(1)
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in bench.targets_table(measured)[2:]]
+    assert next(r for r in rows if r[0].startswith("gradient"))[2] == "yes"
+    assert next(r for r in rows if r[0].startswith("every scheme"))[1:] == ["at most 1.00×", "yes"]
+    assert bench.targets_table({})[2:] == []
 
 
 @pytest.mark.slow  # make test-all
