@@ -152,13 +152,18 @@ class GridSample:
         """Per block, (stencil, its `field`, "after" or "before" the update, at the stencil nodes,
         (k, s, n)); each field is gathered on its first use only."""
         if field not in self._gathered:
-            position = {"after": 1, "before": 2}[field]
-            if any(block[position] is None for block in self.blocks):
-                raise ValueError(f"GridSample: the grid velocity {field} the update is read, but a block has "
-                                 "none (its before is None)")
+            position = self._given(field)
             self._gathered[field] = [(block[0], gather_from_nodes(block[position], block[0]))
                                      for block in self.blocks]
         return self._gathered[field]
+
+    def _given(self, field: str) -> int:
+        """The position of `field` in a block; ValueError if a block holds None there."""
+        position = {"after": 1, "before": 2}[field]
+        if any(block[position] is None for block in self.blocks):
+            raise ValueError(f"GridSample: the grid velocity {field} the update is read, but a block "
+                             "holds None for it")
+        return position
 
     @property
     def ndim(self) -> int:
@@ -185,9 +190,7 @@ class GridSample:
         (a (sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i), through one gather of the
         combined node field instead of two (FLIP's step went from 1.28-1.32x PIC's to 0.92-0.94x,
         docs/performance.md)."""
-        if any(before is None for _, _, before in self.blocks):
-            raise ValueError("GridSample.blend reads the grid velocity before the update, which was not "
-                             "given (a block's before is None)")
+        self._given("before")
         return jnp.concatenate([interpolate(st, gather_from_nodes(after - ratio * before, st))
                                 for st, after, before in self.blocks], axis=0)
 
