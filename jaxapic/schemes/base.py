@@ -188,8 +188,8 @@ class GridSample:
     def blend(self, ratio) -> Float[Array, "d n"]:
         """sum_i w_ip (v~_i - a v_i) for a blend ratio a, the grid part of the PIC/FLIP blend
         (a (sum_i w_ip (v~_i - v_i)) + (1 - a) sum_i w_ip v~_i), through one gather of the
-        combined node field instead of two (FLIP's step went from 1.28-1.32x PIC's to 0.92-0.94x,
-        docs/performance.md)."""
+        combined node field instead of two (FLIP's step went from 1.2-1.3x PIC's to 1.1-1.16x with
+        scalar gathers, 0.9-1.0x with the vector gathers: docs/performance.md)."""
         self._given("before")
         return jnp.concatenate([interpolate(st, gather_from_nodes(after - ratio * before, st))
                                 for st, after, before in self.blocks], axis=0)
