@@ -15,7 +15,6 @@
    Warp on the CPU (``benchmarks/peers``), first checked against jaxapic's trajectory in float64
    (max position difference after 1000 steps), then timed interleaved with jaxapic on the same
    particles, with the ratios taken round by round: at the three mpm88 sizes, one process each.
-
 5. The targets of issue 13, each with what this run measured and whether it is met (`targets_table`).
 
 All timings are float32, medians of --repeats runs with min and max, compile time apart, with
@@ -155,7 +154,7 @@ def gradient_table(plan, repeats: int) -> tuple[list[str], list[dict]]:
     return table, measured
 
 
-def peers_tables(plan, repeats: int) -> list[str]:
+def peers_tables(plan, repeats: int) -> tuple[list[str], list[dict]]:
     steps = plan["trajectory_steps"]
     differences = in_subprocess(
         "import json; from benchmarks.peers.check_trajectories import trajectory_differences; "
