@@ -416,7 +416,7 @@ def test_g2p_gathers_only_the_node_fields_its_rule_reads(name):
     """G2P gathers each node field it reads once and no other (``GridSample.gathered``, lazy): PIC,
     APIC and the FLIP blend (``GridSample.blend``, a v_p + sum_i w_ip (v~_i - a v_i)) one gather,
     ASFLIP two. A gather of the unused field, or a blend written as `change` plus `velocity`, adds
-    one (each gather was 10-25% of a step, docs/performance.md)."""
+    one (FLIP's second gather made its step 1.2-1.3x PIC's, docs/performance.md)."""
     grid = jaxapic.Grid((8, 8), 0.125)
     scheme = jaxapic.make_scheme(name, "quadratic")
     p = scheme.prepare(jaxapic.make_particles(np.random.default_rng(0).uniform(0.3, 0.7, (6, 2)),
