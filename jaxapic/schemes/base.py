@@ -80,13 +80,14 @@ def gather_from_nodes(field: Float[Array, " k *shape"], st: Stencil) -> Float[Ar
     checks (3-4% of a step of every scheme, mpm88 at 8192 particles, measured against
     ``mode="fill"``).
 
-    Up to `VECTOR_GATHER_BYTES` of gathered values, one gather of k-vectors from the field laid out
-    node-major, (num_nodes + 1, k); above, one flat scalar gather per component. The same values
+    For k > 1 components and up to `VECTOR_GATHER_BYTES` of gathered values, one gather of k-vectors
+    from the field laid out node-major, (num_nodes + 1, k); else (the MAC grid's one-component face
+    fields among them) one flat scalar gather per component. The same values
     either way. The vector gather ran the 8192-particle steps up to 15% faster (quadratic asflip;
     the gradients' mpm88 forward loop 0.75x the time) and the larger ones up to 9% slower (262144
     particles 1.05-1.07x, the 3D elastic block 1.04-1.09x): docs/performance.md."""
     k, (s, n) = field.shape[0], st.flat.shape
-    if k * s * n * field.dtype.itemsize <= VECTOR_GATHER_BYTES:
+    if k > 1 and k * s * n * field.dtype.itemsize <= VECTOR_GATHER_BYTES:
         table = jnp.concatenate([field.reshape(k, -1), jnp.zeros((k, 1), field.dtype)], axis=1).T
         return jnp.moveaxis(table.at[st.flat].get(mode="promise_in_bounds"), -1, 0)
 
