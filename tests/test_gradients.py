@@ -344,7 +344,8 @@ def test_optimized_initial_velocity_is_the_ballistic_answer(tmp_path):
 @pytest.mark.slow
 def test_gradient_noise_runs(tmp_path):
     rows = _experiment("gradient_noise")["main"](["--out", str(tmp_path), "--seeds", "3", "--steps", "20"])
-    assert len(rows) == 10 and all(np.isfinite(r["mean"]) for r in rows)
+    # every scheme of the registry, two parameters each (written when there were five schemes: 10)
+    assert len(rows) == 2 * len(SCHEMES) and all(np.isfinite(r["mean"]) for r in rows)
 
 
 @pytest.mark.slow  # about 23 s: locating the NaN re-runs the gradient op by op
