@@ -36,7 +36,6 @@ def test_gradient_cost_runs(capsys):
     assert "memory MB" in capsys.readouterr().out
 
 
-
 def test_gradient_cost_ratio_is_the_median_of_the_rounds(monkeypatch):
     """A gradient's "vs forward" is the median over the rounds of its time over the forward run's in
     the same round, with made-up run times on a fake clock: the forward takes 1, 1 and 4 s, the
@@ -66,6 +65,7 @@ def test_gradient_cost_ratio_is_the_median_of_the_rounds(monkeypatch):
     assert order == ["forward", "gradient"] * 3
     assert rows["forward"] == (2.0, 1.0, 1.0, 4.0, 100, 1.0)
     assert rows["gradient"] == (5.0, 4.0, 3.0, 4.0, 700, 3.0)
+
 
 @pytest.mark.slow  # make test-all
 def test_fluid_step_runs(capsys):
